@@ -1,0 +1,266 @@
+"""The multi-agent environment base class.
+
+Every scenario and wrapper implements two pure functions, ``reset_env`` and ``step_env``; this base class
+adds what all of them share, written and tested once:
+
+* **auto-reset** from a freshly sampled state when an episode ends (:meth:`MultiAgentEnv.step`), and a
+  batched variant (:meth:`MultiAgentEnv.step_batch`) that samples resets only on the steps where at least
+  one environment of the batch ended, instead of on every step as a ``vmap`` of ``step`` must;
+* the **alive mask**: agents that are lost observe zeros, earn nothing and are reported as terminated;
+* the split between ``terminated`` (task end or death) and ``truncated`` (time limit), per agent.
+
+Conventions (agents always on the leading axis):
+
+``obs``         ``(num_agents, *obs_shape)`` float32
+``reward``      ``(num_agents,)`` float32
+``terminated``  ``(num_agents,)`` bool — the agent's episode ended for a task reason or it was lost
+``truncated``   ``(num_agents,)`` bool — the time limit cut the episode
+``info``        dict of arrays; always holds ``episode_done`` (scalar bool), ``final_observation``
+                (the observation *before* any auto-reset, for bootstrapping truncated episodes) and
+                ``metrics`` (the scenario's episode metrics up to and including this step: read them
+                where ``episode_done`` is true to get finished episodes)
+
+# Important: when ``info["episode_done"]`` is true, ``obs`` and ``state`` already belong to the next
+# episode, while ``reward``, ``terminated``, ``truncated`` and ``info`` describe the step that ended the
+# old one.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, Generic, TypeVar
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from stigmax.core import params as P
+from stigmax.core.spaces import Space
+
+Array = jax.Array
+
+
+@struct.dataclass
+class EnvState:
+    """Fields every scenario state carries; scenarios subclass it."""
+
+    time: Array  # () int32, steps since the episode began
+    alive: Array  # (num_agents,) bool, False for lost or inactive agent slots
+
+
+StateT = TypeVar("StateT")
+ParamsT = TypeVar("ParamsT")
+StepOut = tuple[Array, Any, Array, Array, Array, dict[str, Any]]
+
+
+def _select(pred: Array, a: Any, b: Any) -> Any:
+    """Picks ``a`` where ``pred`` (leading batch axis) else ``b``, leaf by leaf."""
+
+    def sel(x: Array, y: Array) -> Array:
+        return jnp.where(pred.reshape(pred.shape + (1,) * (x.ndim - pred.ndim)), x, y)
+
+    return jax.tree_util.tree_map(sel, a, b)
+
+
+class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
+    """Pure, jittable multi-agent environment with fixed agent slots.
+
+    Subclasses implement :meth:`reset_env`, :meth:`step_env`, :meth:`global_state` and the spaces.
+    Scenarios configure themselves with :meth:`_configure`; wrappers delegate to the env they wrap.
+    """
+
+    env_id: str = "unregistered"
+    config: Any
+    _default_params: Any
+
+    # ---------------------------------------------------------------- configuration
+    def _configure(self, config_cls: type, params_cls: type, overrides: dict[str, Any]) -> None:
+        """Splits ``overrides`` between the static config and the traced params and validates both.
+
+        Raises:
+            ValueError: naming an unknown key (with the allowed ones) or an out-of-range value.
+        """
+        owner = self.env_id
+        cfg_names = set(P.field_names(config_cls))
+        par_names = set(P.field_names(params_cls))
+        for key in overrides:
+            if key not in cfg_names and key not in par_names:
+                raise ValueError(P.unknown_key_message(owner, key, cfg_names | par_names))
+        cfg_over = {k: v for k, v in overrides.items() if k in cfg_names}
+        par_over = {k: v for k, v in overrides.items() if k in par_names}
+        self.config = P.apply(config_cls(), cfg_over, owner)
+        self._default_params = P.apply(params_cls(), par_over, owner)
+        self.check_params(self._default_params)
+
+    def check_params(self, params: ParamsT) -> None:
+        """Cross-field checks between config and params; raises ``ValueError``. Default: none."""
+
+    def replace_params(self, params: ParamsT | None = None, **changes: Any) -> ParamsT:
+        """Returns validated params with ``changes`` applied (unknown keys and bad values raise)."""
+        base = self.default_params if params is None else params
+        out = P.apply(base, changes, self.env_id)
+        self.check_params(out)
+        return out
+
+    @property
+    def default_params(self) -> ParamsT:
+        """The params this env was made with (defaults plus overrides given to ``make``)."""
+        return self._default_params
+
+    @property
+    @abc.abstractmethod
+    def num_agents(self) -> int:
+        """Number of agent slots (the leading axis of every per-agent array)."""
+
+    # ---------------------------------------------------------------- scenario interface
+    @abc.abstractmethod
+    def reset_env(self, key: Array, params: ParamsT) -> tuple[Array, StateT]:
+        """Samples a fresh episode: ``(obs, state)``."""
+
+    @abc.abstractmethod
+    def step_env(self, key: Array, state: StateT, actions: Array, params: ParamsT) -> StepOut:
+        """Advances one step without auto-reset."""
+
+    @abc.abstractmethod
+    def global_state(self, state: StateT, params: ParamsT | None = None) -> Array:
+        """Agent-specific global state for centralized critics: ``(num_agents, state_dim)``."""
+
+    @abc.abstractmethod
+    def observation_space(self, params: ParamsT | None = None) -> Space:
+        """The observation space of one agent."""
+
+    @abc.abstractmethod
+    def action_space(self, params: ParamsT | None = None) -> Space:
+        """The action space of one agent."""
+
+    def alive_of(self, state: StateT) -> Array:
+        """The ``(num_agents,)`` alive mask of a state (wrappers look inside theirs)."""
+        return state.alive  # type: ignore[attr-defined]
+
+    def render_scene(self, state: StateT, params: ParamsT | None = None) -> Any:
+        """A numpy :class:`stigmax.render.Scene` of one (unbatched) state, for frames and viewers."""
+        raise NotImplementedError(f"{self.env_id} does not render")
+
+    # ---------------------------------------------------------------- public API
+    def _params(self, params: ParamsT | None) -> ParamsT:
+        return self.default_params if params is None else params
+
+    def _masked_reset(self, key: Array, params: ParamsT) -> tuple[Array, StateT]:
+        obs, state = self.reset_env(key, params)
+        alive = self.alive_of(state)
+        obs = jnp.where(alive.reshape(alive.shape + (1,) * (obs.ndim - 1)), obs, 0.0)
+        return obs, state
+
+    def _masked_step(self, key: Array, state: StateT, actions: Array, params: ParamsT) -> StepOut:
+        was_alive = self.alive_of(state)
+        obs, new_state, reward, terminated, truncated, info = self.step_env(
+            key, state, actions, params
+        )
+        alive = self.alive_of(new_state)
+        obs = jnp.where(alive.reshape(alive.shape + (1,) * (obs.ndim - 1)), obs, 0.0)
+        reward = jnp.where(was_alive, reward, 0.0).astype(jnp.float32)
+        terminated = terminated | ~alive
+        done = jnp.all(terminated | truncated)
+        info = {**info, "final_observation": obs, "episode_done": done}
+        return obs, new_state, reward, terminated, truncated, info
+
+    def reset(self, key: Array, params: ParamsT | None = None) -> tuple[Array, StateT]:
+        """Starts an episode. Pure: the same key gives the same episode."""
+        return self._masked_reset(key, self._params(params))
+
+    def step(self, key: Array, state: StateT, actions: Array, params: ParamsT | None = None) -> StepOut:
+        """Advances one step and auto-resets from a freshly sampled state when the episode ends."""
+        params = self._params(params)
+        key_step, key_reset = jax.random.split(key)
+        obs, new_state, reward, terminated, truncated, info = self._masked_step(
+            key_step, state, actions, params
+        )
+        obs, new_state = jax.lax.cond(
+            info["episode_done"],
+            lambda: self._masked_reset(key_reset, params),
+            lambda: (obs, new_state),
+        )
+        return obs, new_state, reward, terminated, truncated, info
+
+    def reset_batch(
+        self, keys: Array, params: ParamsT | None = None, params_batched: bool = False
+    ) -> tuple[Array, StateT]:
+        """``vmap`` of :meth:`reset` over ``keys`` (and over ``params`` if ``params_batched``)."""
+        axis = 0 if params_batched else None
+        return jax.vmap(self._masked_reset, in_axes=(0, axis))(keys, self._params(params))
+
+    def step_batch(
+        self,
+        keys: Array,
+        states: StateT,
+        actions: Array,
+        params: ParamsT | None = None,
+        params_batched: bool = False,
+    ) -> StepOut:
+        """Steps a batch of environments; identical to ``vmap(step)`` but resets only when needed.
+
+        Under ``vmap``, the ``lax.cond`` in :meth:`step` becomes a select that samples a reset on every
+        step. Here the condition is whether *any* environment of the batch ended, a scalar, so the
+        reset is skipped on the (usual) steps where none did.
+        """
+        params = self._params(params)
+        axis = 0 if params_batched else None
+        split = jax.vmap(jax.random.split)(keys)
+        key_step, key_reset = split[:, 0], split[:, 1]
+        obs, new_states, reward, terminated, truncated, info = jax.vmap(
+            self._masked_step, in_axes=(0, 0, 0, axis)
+        )(key_step, states, actions, params)
+        done = info["episode_done"]
+
+        def with_reset() -> tuple[Array, StateT]:
+            obs_r, states_r = jax.vmap(self._masked_reset, in_axes=(0, axis))(key_reset, params)
+            return _select(done, obs_r, obs), _select(done, states_r, new_states)
+
+        obs, new_states = jax.lax.cond(jnp.any(done), with_reset, lambda: (obs, new_states))
+        return obs, new_states, reward, terminated, truncated, info
+
+
+class Wrapper(MultiAgentEnv):
+    """Base for wrappers: delegates everything to the wrapped env; override what changes."""
+
+    def __init__(self, env: MultiAgentEnv):
+        self.env = env
+        self.env_id = env.env_id
+        self.config = env.config
+        self._default_params = env.default_params
+
+    @property
+    def num_agents(self) -> int:
+        return self.env.num_agents
+
+    def check_params(self, params: Any) -> None:
+        self.env.check_params(params)
+
+    def reset_env(self, key: Array, params: Any) -> tuple[Array, Any]:
+        return self.env.reset_env(key, params)
+
+    def step_env(self, key: Array, state: Any, actions: Array, params: Any) -> StepOut:
+        return self.env.step_env(key, state, actions, params)
+
+    def global_state(self, state: Any, params: Any = None) -> Array:
+        return self.env.global_state(state, params)
+
+    def observation_space(self, params: Any = None) -> Space:
+        return self.env.observation_space(params)
+
+    def action_space(self, params: Any = None) -> Space:
+        return self.env.action_space(params)
+
+    def alive_of(self, state: Any) -> Array:
+        return self.env.alive_of(state)
+
+    def render_scene(self, state: Any, params: Any = None) -> Any:
+        return self.env.render_scene(state, params)
+
+    @property
+    def unwrapped(self) -> MultiAgentEnv:
+        """The innermost scenario."""
+        env = self.env
+        while isinstance(env, Wrapper):
+            env = env.env
+        return env

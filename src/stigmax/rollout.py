@@ -1,0 +1,119 @@
+"""Rollouts shared by evaluation, the CLI, videos and benchmarks.
+
+* :func:`evaluate` runs ``num_episodes`` complete episodes of any policy in parallel (one environment
+  per episode, one compile) and returns each finished episode's metrics and return.
+* :func:`rollout_states` steps one environment and keeps every state, for rendering.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stigmax.core.env import MultiAgentEnv
+from stigmax.policies.base import Policy
+
+Array = jax.Array
+
+
+def _max_steps(env: MultiAgentEnv, params: Any) -> int:
+    steps = getattr(params, "max_steps", None)
+    if steps is None:
+        raise ValueError(f"{env.env_id} params have no 'max_steps'; pass num_steps explicitly")
+    return int(steps)
+
+
+def make_evaluate(
+    env: MultiAgentEnv, policy: Policy, num_episodes: int, params: Any = None
+) -> Callable[[Array], dict[str, Array]]:
+    """Builds a jitted ``key -> metrics`` that plays ``num_episodes`` episodes to their end.
+
+    Every environment runs exactly until its first episode ends (at the latest at ``max_steps``), and
+    the metrics of that episode are kept. Returns arrays of shape ``(num_episodes,)``: every entry of
+    ``info["metrics"]``, plus ``return`` (sum of rewards over agents and steps) and ``length``.
+    """
+    params = env.default_params if params is None else params
+    horizon = _max_steps(env, params)
+
+    def run(key: Array) -> dict[str, Array]:
+        k_reset, k_run = jax.random.split(key)
+        obs, states = env.reset_batch(jax.random.split(k_reset, num_episodes), params)
+        carry = jax.vmap(lambda _: policy.init_carry(env.num_agents))(jnp.arange(num_episodes))
+
+        def body(loop: tuple, key_t: Array) -> tuple[tuple, None]:
+            obs, states, carry, finished, record, ret, length = loop
+            k_act, k_env = jax.random.split(key_t)
+            actions, carry = jax.vmap(policy.act)(jax.random.split(k_act, num_episodes), obs, carry)
+            obs, states, reward, _, _, info = env.step_batch(
+                jax.random.split(k_env, num_episodes), states, actions, params
+            )
+            done = info["episode_done"]
+            first = done & ~finished
+            record = jax.tree_util.tree_map(
+                lambda r, m: jnp.where(first, m, r), record, info["metrics"]
+            )
+            ret = ret + jnp.where(finished, 0.0, jnp.sum(reward, axis=1))
+            length = length + (~finished).astype(jnp.int32)
+            carry = jax.vmap(policy.reset_carry)(carry, done)
+            return (obs, states, carry, finished | done, record, ret, length), None
+
+        metric_shapes = jax.eval_shape(
+            lambda: env.step_batch(
+                jax.random.split(k_run, num_episodes), states,
+                jax.vmap(policy.act)(jax.random.split(k_run, num_episodes), obs, carry)[0], params,
+            )[5]["metrics"]
+        )
+        record = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shapes)
+        init = (
+            obs, states, carry, jnp.zeros(num_episodes, bool), record,
+            jnp.zeros(num_episodes, jnp.float32), jnp.zeros(num_episodes, jnp.int32),
+        )
+        (_, _, _, _, record, ret, length), _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
+        return {**record, "return": ret, "length": length.astype(jnp.float32)}
+
+    return jax.jit(run)
+
+
+def evaluate(
+    env: MultiAgentEnv, policy: Policy, key: Array, num_episodes: int, params: Any = None
+) -> dict[str, np.ndarray]:
+    """Plays ``num_episodes`` episodes and returns per-episode metrics as numpy arrays."""
+    out = make_evaluate(env, policy, num_episodes, params)(key)
+    return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+
+
+def rollout_states(
+    env: MultiAgentEnv, policy: Policy, key: Array, num_steps: int, params: Any = None
+) -> list[Any]:
+    """Steps one environment ``num_steps`` times (auto-resetting) and returns every state, reset first.
+
+    States come back as a list of unbatched pytrees on the host, ready for ``env.render_scene``.
+    """
+    params = env.default_params if params is None else params
+    k_reset, k_run = jax.random.split(key)
+
+    @jax.jit
+    def run(k_reset: Array, k_run: Array) -> tuple[Any, Any]:
+        obs, state = env.reset(k_reset, params)
+        carry = policy.init_carry(env.num_agents)
+
+        def body(loop: tuple, key_t: Array) -> tuple[tuple, Any]:
+            obs, state, carry = loop
+            k_act, k_env = jax.random.split(key_t)
+            actions, carry = policy.act(k_act, obs, carry)
+            obs, state, _, _, _, info = env.step(k_env, state, actions, params)
+            carry = policy.reset_carry(carry, info["episode_done"])
+            return (obs, state, carry), state
+
+        _, states = jax.lax.scan(body, (obs, state, carry), jax.random.split(k_run, num_steps))
+        return state, states
+
+    first, stacked = jax.device_get(run(k_reset, k_run))
+    out = [first]
+    for t in range(num_steps):
+        out.append(jax.tree_util.tree_map(lambda x, t=t: x[t], stacked))
+    return out

@@ -1,0 +1,300 @@
+"""The PettingZoo adapter against PettingZoo's own API and seed tests, on every registered scenario and
+on a tiny private env whose agents die on a schedule (so the shrinking ``agents`` list is exercised)."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+import stigmax
+from stigmax.core.env import EnvState, MultiAgentEnv
+from stigmax.core.spaces import Box, Discrete, Space
+from stigmax.wrappers.pettingzoo import PettingZooParallelEnv
+
+# ---------------------------------------------------------------------------- a tiny env
+
+
+@struct.dataclass
+class TinyState(EnvState):
+    pos: jax.Array  # (N,) float32 on a line, clipped to [-1, 1]
+
+
+@struct.dataclass
+class TinyParams:
+    noise: float = 0.05
+    step_size: float = 0.1
+
+
+class TinyEnv(MultiAgentEnv):
+    """Agents on a line; odd slots die on step ``2 + slot``; the episode is cut at ``max_steps``.
+
+    ``action`` picks the action space: ``"discrete"`` (0 stays, 1 left, 2 right), ``"box"`` (a velocity
+    in [-1, 1], zero included) or ``"box_nozero"`` (a speed in [0.5, 1], no zero action).
+    """
+
+    env_id = "tiny-v0"
+
+    def __init__(self, n: int = 5, max_steps: int = 12, action: str = "discrete") -> None:
+        self.n = n
+        self.max_steps = max_steps
+        self.action = action
+        self.config = None
+        self._default_params = TinyParams()
+        lifetime = np.full(n, 10**6, np.int32)
+        lifetime[1::2] = 2 + np.arange(n)[1::2]
+        self.lifetime = jnp.asarray(lifetime)
+
+    @property
+    def num_agents(self) -> int:
+        return self.n
+
+    def _obs(self, state: TinyState) -> jax.Array:
+        t = jnp.broadcast_to(state.time / self.max_steps, (self.n,)).astype(jnp.float32)
+        return jnp.stack([state.pos, t], axis=-1)
+
+    def reset_env(self, key: jax.Array, params: TinyParams) -> tuple[jax.Array, TinyState]:
+        pos = jax.random.uniform(key, (self.n,), jnp.float32, -0.5, 0.5)
+        state = TinyState(time=jnp.int32(0), alive=jnp.ones(self.n, bool), pos=pos)
+        return self._obs(state), state
+
+    def step_env(self, key: jax.Array, state: TinyState, actions: jax.Array, params: TinyParams):
+        if self.action == "discrete":
+            vel = jnp.asarray([0.0, -1.0, 1.0])[actions]
+        else:
+            vel = actions[:, 0]
+        noise = params.noise * jax.random.normal(key, (self.n,))
+        pos = jnp.clip(state.pos + params.step_size * vel + noise, -1.0, 1.0)
+        time = state.time + 1
+        alive = state.alive & (time < self.lifetime)
+        new = TinyState(time=time, alive=alive, pos=pos)
+        reward = -jnp.abs(pos)
+        terminated = jnp.zeros(self.n, bool)
+        truncated = jnp.broadcast_to(time >= self.max_steps, (self.n,))
+        info = {"metrics": {"mean_abs_pos": jnp.mean(jnp.abs(pos)), "alive": jnp.sum(alive)}}
+        return self._obs(new), new, reward, terminated, truncated, info
+
+    def global_state(self, state: TinyState, params: Any = None) -> jax.Array:
+        return jnp.broadcast_to(state.pos, (self.n, self.n))
+
+    def observation_space(self, params: Any = None) -> Space:
+        return Box(low=(-1.0, 0.0), high=(1.0, 1.0), shape=(2,))
+
+    def action_space(self, params: Any = None) -> Space:
+        if self.action == "discrete":
+            return Discrete(3)
+        if self.action == "box":
+            return Box(low=-1.0, high=1.0, shape=(1,))
+        return Box(low=0.5, high=1.0, shape=(1,))
+
+    def render_scene(self, state: TinyState, params: Any = None) -> Any:
+        from stigmax.render.scene import Scene
+
+        pos = np.asarray(state.pos)
+        xy = np.stack([pos + 1.0, np.full_like(pos, 0.5)], axis=-1)
+        return Scene(
+            width=2.0,
+            height=1.0,
+            agent_pos=xy,
+            agent_heading=np.zeros(self.n),
+            agent_radius=0.05,
+            agent_alive=np.asarray(state.alive),
+            agent_load=np.zeros(self.n, bool),
+            title=f"tiny t={int(state.time)}",
+        )
+
+
+# ---------------------------------------------------------------------------- cases
+
+_SMALL_OVERRIDES = ({"num_agents": 4, "max_steps": 40}, {"num_agents": 4}, {"max_steps": 40}, {})
+
+
+def _registered_ids() -> list[Any]:
+    try:
+        return stigmax.list_envs()
+    except ModuleNotFoundError as err:  # a scenario module the registry lists is not written yet
+        skip = pytest.mark.skip(reason=f"registry incomplete: {err}")
+        return [pytest.param("registry", marks=skip)]
+
+
+_ENVS: dict[str, MultiAgentEnv] = {}
+
+
+def _env(case: str) -> MultiAgentEnv:
+    """One env object per case for the whole module, so adapters share their compiled functions."""
+    if case not in _ENVS:
+        if case.startswith("tiny-"):
+            _ENVS[case] = TinyEnv(action=case.removeprefix("tiny-"))
+        else:
+            for overrides in _SMALL_OVERRIDES:
+                try:
+                    _ENVS[case] = stigmax.make(case, **overrides)
+                    break
+                except ValueError:
+                    continue
+    return _ENVS[case]
+
+
+REGISTERED = _registered_ids()
+CASES = ["tiny-discrete", "tiny-box", *REGISTERED]
+
+_API_WARNINGS = ("Live agent was not given", "was dead last turn", "No agents present")
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_parallel_api(case: str) -> None:
+    env = PettingZooParallelEnv(_env(case))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        parallel_api_test(env, num_cycles=50)
+    bad = [str(w.message) for w in caught if any(s in str(w.message) for s in _API_WARNINGS)]
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_parallel_seed(case: str) -> None:
+    env = _env(case)
+    parallel_seed_test(lambda: PettingZooParallelEnv(env), num_cycles=10)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_observations_in_space_and_episode_ends(case: str) -> None:
+    env = PettingZooParallelEnv(_env(case))
+    obs, infos = env.reset(seed=3)
+    assert set(obs) == set(infos) == set(env.agents)
+    for _ in range(10_000):
+        for agent, o in obs.items():
+            assert env.observation_space(agent).contains(o), (agent, o)
+        obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+        if not env.agents:
+            break
+    assert not env.agents, "the episode never ended"
+
+
+# ---------------------------------------------------------------------------- adapter semantics
+
+
+def _noop(env: PettingZooParallelEnv) -> dict[str, int]:
+    return dict.fromkeys(env.agents, 0)
+
+
+def test_agents_shrink_as_agents_die_and_episode_truncates() -> None:
+    env = PettingZooParallelEnv(_env("tiny-discrete"))
+    assert env.possible_agents == [f"agent_{i}" for i in range(5)]
+    env.reset(seed=0)
+    assert env.agents == env.possible_agents
+    seen_agents = []
+    for t in range(1, 13):
+        live = list(env.agents)
+        obs, rew, term, trunc, infos = env.step(_noop(env))
+        assert set(obs) == set(rew) == set(term) == set(trunc) == set(infos) == set(live)
+        seen_agents.append(list(env.agents))
+        for agent, finished in term.items():
+            slot = int(agent.split("_")[1])
+            assert finished == (slot % 2 == 1 and t == 2 + slot), (t, agent)
+        if t < 12:
+            assert not any(trunc.values())
+    # seen_agents[t - 1] is the list after step t
+    assert seen_agents[1] == env.possible_agents  # nobody dies before step 3
+    assert seen_agents[2] == ["agent_0", "agent_2", "agent_3", "agent_4"]  # agent_1 on step 3
+    assert seen_agents[4] == ["agent_0", "agent_2", "agent_4"]  # agent_3 on step 5
+    assert all(trunc.values()) and set(trunc) == {"agent_0", "agent_2", "agent_4"}
+    assert env.agents == []
+    assert set(infos["agent_0"]["metrics"]) == {"mean_abs_pos", "alive"}
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+    env.reset()
+    assert env.agents == env.possible_agents
+
+
+def test_missing_actions_take_the_zero_action() -> None:
+    a, b = (PettingZooParallelEnv(_env("tiny-discrete")) for _ in range(2))
+    a.reset(seed=5)
+    b.reset(seed=5)
+    for _ in range(6):
+        out_a = a.step(_noop(a))
+        out_b = b.step({"agent_0": 0})
+        np.testing.assert_array_equal(out_a[0]["agent_2"], out_b[0]["agent_2"])
+        assert out_a[1] == out_b[1]
+
+
+def test_missing_actions_without_a_zero_action_raise() -> None:
+    env = PettingZooParallelEnv(_env("tiny-box_nozero"))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="no action for live agents"):
+        env.step({"agent_0": np.array([0.7], np.float32)})
+    env.step({a: np.array([0.7]) for a in env.agents})  # float64 is accepted and cast
+
+
+def test_actions_for_finished_agents_are_ignored_and_bad_actions_rejected() -> None:
+    env = PettingZooParallelEnv(_env("tiny-discrete"))
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(_noop(env))
+    assert "agent_1" not in env.agents
+    env.step({**_noop(env), "agent_1": 2})  # dead: ignored
+    with pytest.raises(ValueError, match="outside"):
+        env.step({**_noop(env), "agent_0": 7})
+    with pytest.raises(ValueError, match="integer"):
+        env.step({**_noop(env), "agent_0": 1.5})
+    with pytest.raises(KeyError, match="unknown agent"):
+        env.step({"agent_99": 0})
+    with pytest.raises(KeyError):
+        env.action_space("nobody")
+
+
+def test_seeding_is_reproducible() -> None:
+    def rollout(seed: int | None, env: PettingZooParallelEnv) -> list[float]:
+        env.reset(seed=seed)
+        out = []
+        while env.agents:
+            _, rew, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+            out.extend(rew.values())
+        return out
+
+    x, y = (PettingZooParallelEnv(_env("tiny-discrete")) for _ in range(2))
+    assert rollout(12, x) != rollout(11, x)
+    assert rollout(11, x) == rollout(11, y)
+    # An unseeded reset continues the seeded stream, so sequences of episodes are reproducible too.
+    assert rollout(None, x) == rollout(None, y)
+    with pytest.raises(ValueError, match="seed"):
+        x.reset(seed=-1)
+
+
+def test_spaces_are_cached_gymnasium_spaces() -> None:
+    env = PettingZooParallelEnv(_env("tiny-box"))
+    for agent in env.possible_agents:
+        assert env.observation_space(agent) is env.observation_space(agent)
+        assert env.action_space(agent) is env.action_space(agent)
+    assert env.action_space("agent_0") is not env.action_space("agent_1")
+    assert env.metadata == {"render_modes": ["rgb_array"], "name": "tiny-v0"}
+
+
+def test_render_state_and_errors() -> None:
+    env = PettingZooParallelEnv(_env("tiny-discrete"), render_mode="rgb_array")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+    env.reset(seed=1)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.shape == (256, 512, 3)
+    state = env.state()
+    assert state.shape == (5, 5) and env.state_space.contains(state)
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert PettingZooParallelEnv(_env("tiny-discrete")).render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        PettingZooParallelEnv(_env("tiny-discrete"), render_mode="human")
+
+
+@pytest.mark.parametrize("case", REGISTERED)
+def test_render_registered(case: str) -> None:
+    env = PettingZooParallelEnv(_env(case), render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step({a: env.action_space(a).sample() for a in env.agents})
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and max(frame.shape[:2]) == 512
