@@ -20,9 +20,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-DEFAULT_GRID: tuple[tuple[int, int], ...] = tuple(
-    (agents, envs) for agents in (8, 32, 128) for envs in (1, 64, 1024)
-) + ((1024, 1),)
+DEFAULT_GRID: tuple[tuple[int, int], ...] = (
+    *tuple((agents, envs) for agents in (8, 32, 128) for envs in (1, 64, 1024)),
+    (1024, 1),
+)
 
 # One environment of 1,024 agents uses a 64 m arena (about the agent density of 100 agents in the
 # default 20 m arena): a thousand 0.2 m robots cannot spawn clear of each other in the default nest.
@@ -65,7 +66,9 @@ def measure_one(
         def body(loop: tuple, k: jax.Array) -> tuple[tuple, None]:
             obs, states, total = loop
             k_act, k_env = jax.random.split(k)
-            actions = jax.vmap(lambda kk: space.sample(kk, num_agents))(jax.random.split(k_act, num_envs))
+            actions = jax.vmap(lambda kk: space.sample(kk, num_agents))(
+                jax.random.split(k_act, num_envs)
+            )
             obs, states, reward, *_ = env.step_batch(
                 jax.random.split(k_env, num_envs), states, actions, params
             )
@@ -123,8 +126,14 @@ def run_grid(
     for agents, envs in grid:
         overrides = LARGE_SWARM_OVERRIDES if agents >= 1024 else {}
         cmd = [
-            sys.executable, "-m", "stigmax.bench", env_id, str(agents), str(envs),
-            json.dumps(overrides), str(repeats),
+            sys.executable,
+            "-m",
+            "stigmax.bench",
+            env_id,
+            str(agents),
+            str(envs),
+            json.dumps(overrides),
+            str(repeats),
         ]
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
@@ -163,7 +172,9 @@ def write_json(results: list[SimResult], path: Path) -> None:
     """Writes results and machine facts atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps({"machine": machine_info(), "results": [asdict(r) for r in results]}, indent=2))
+    tmp.write_text(
+        json.dumps({"machine": machine_info(), "results": [asdict(r) for r in results]}, indent=2)
+    )
     os.replace(tmp, path)
 
 

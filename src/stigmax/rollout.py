@@ -63,16 +63,25 @@ def make_evaluate(
 
         metric_shapes = jax.eval_shape(
             lambda: env.step_batch(
-                jax.random.split(k_run, num_episodes), states,
-                jax.vmap(policy.act)(jax.random.split(k_run, num_episodes), obs, carry)[0], params,
+                jax.random.split(k_run, num_episodes),
+                states,
+                jax.vmap(policy.act)(jax.random.split(k_run, num_episodes), obs, carry)[0],
+                params,
             )[5]["metrics"]
         )
         record = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shapes)
         init = (
-            obs, states, carry, jnp.zeros(num_episodes, bool), record,
-            jnp.zeros(num_episodes, jnp.float32), jnp.zeros(num_episodes, jnp.int32),
+            obs,
+            states,
+            carry,
+            jnp.zeros(num_episodes, bool),
+            record,
+            jnp.zeros(num_episodes, jnp.float32),
+            jnp.zeros(num_episodes, jnp.int32),
         )
-        (_, _, _, _, record, ret, length), _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
+        (_, _, _, _, record, ret, length), _ = jax.lax.scan(
+            body, init, jax.random.split(k_run, horizon)
+        )
         return {**record, "return": ret, "length": length.astype(jnp.float32)}
 
     return jax.jit(run)

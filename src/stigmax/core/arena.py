@@ -46,9 +46,12 @@ def circle_distance(points: Array, obstacles: Obstacles) -> Array:
     if obstacles.circles.shape[0] == 0:
         return jnp.full(points.shape[:1], _FAR, jnp.float32)
     c = obstacles.circles
-    d = jnp.sqrt(
-        (points[:, None, 0] - c[None, :, 0]) ** 2 + (points[:, None, 1] - c[None, :, 1]) ** 2
-    ) - c[None, :, 2]
+    d = (
+        jnp.sqrt(
+            (points[:, None, 0] - c[None, :, 0]) ** 2 + (points[:, None, 1] - c[None, :, 1]) ** 2
+        )
+        - c[None, :, 2]
+    )
     d = jnp.where(obstacles.circle_active[None, :], d, _FAR)
     return jnp.min(d, axis=1)
 
@@ -82,7 +85,11 @@ def wall_distance(points: Array, width: Array | float, height: Array | float) ->
 
 
 def push_out(
-    pos: Array, radius: Array | float, obstacles: Obstacles, width: Array | float, height: Array | float
+    pos: Array,
+    radius: Array | float,
+    obstacles: Obstacles,
+    width: Array | float,
+    height: Array | float,
 ) -> tuple[Array, Array, Array]:
     """Moves discs of ``radius`` out of obstacles and inside the walls.
 
@@ -191,20 +198,30 @@ def spawn_discs(
     hi = region[2:]
     cand = jax.random.uniform(key, (num, tries, 2), minval=lo, maxval=hi)
 
-    static_clear = jnp.minimum(
-        obstacle_distance(cand.reshape(-1, 2), obstacles),
-        wall_distance(cand.reshape(-1, 2), width, height),
-    ).reshape(num, tries) - radius
+    static_clear = (
+        jnp.minimum(
+            obstacle_distance(cand.reshape(-1, 2), obstacles),
+            wall_distance(cand.reshape(-1, 2), width, height),
+        ).reshape(num, tries)
+        - radius
+    )
     if keep_out is not None and keep_out.shape[0]:
-        dk = jnp.sqrt(
-            (cand[..., None, 0] - keep_out[:, 0]) ** 2 + (cand[..., None, 1] - keep_out[:, 1]) ** 2
-        ) - keep_out[:, 2] - radius
+        dk = (
+            jnp.sqrt(
+                (cand[..., None, 0] - keep_out[:, 0]) ** 2
+                + (cand[..., None, 1] - keep_out[:, 1]) ** 2
+            )
+            - keep_out[:, 2]
+            - radius
+        )
         dk = jnp.where(keep_out[:, 2] > 0, dk, _FAR)
         static_clear = jnp.minimum(static_clear, jnp.min(dk, axis=-1))
 
     def place(placed: Array, i: Array) -> tuple[Array, tuple[Array, Array]]:
         c = cand[i]  # (tries, 2)
-        d = jnp.sqrt((c[:, None, 0] - placed[None, :, 0]) ** 2 + (c[:, None, 1] - placed[None, :, 1]) ** 2)
+        d = jnp.sqrt(
+            (c[:, None, 0] - placed[None, :, 0]) ** 2 + (c[:, None, 1] - placed[None, :, 1]) ** 2
+        )
         clear = jnp.minimum(static_clear[i], jnp.min(d, axis=1) - 2 * radius)
         good = clear >= gap
         pick = jnp.where(jnp.any(good), jnp.argmax(good), jnp.argmax(clear))

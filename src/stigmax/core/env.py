@@ -168,7 +168,9 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
         """Starts an episode. Pure: the same key gives the same episode."""
         return self._masked_reset(key, self._params(params))
 
-    def step(self, key: Array, state: StateT, actions: Array, params: ParamsT | None = None) -> StepOut:
+    def step(
+        self, key: Array, state: StateT, actions: Array, params: ParamsT | None = None
+    ) -> StepOut:
         """Advances one step and auto-resets from a freshly sampled state when the episode ends."""
         params = self._params(params)
         key_step, key_reset = jax.random.split(key)

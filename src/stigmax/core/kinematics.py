@@ -85,9 +85,7 @@ def unicycle_step(
     return new_pos, wrap_angle(heading + dtheta)
 
 
-def wheels_to_unicycle(
-    left: Array, right: Array, wheel_base: Array | float
-) -> tuple[Array, Array]:
+def wheels_to_unicycle(left: Array, right: Array, wheel_base: Array | float) -> tuple[Array, Array]:
     """Wheel rim speeds (m/s) to ``(v, ω)``: ``v = (l + r)/2``, ``ω = (r − l)/wheel_base``."""
     return (left + right) / 2.0, (right - left) / wheel_base
 

@@ -83,7 +83,11 @@ class AntRulesPolicy(Policy):
 
         # Trail following, outward: weight each antenna by how much it points away from the nest.
         pher = jnp.stack(
-            [obs[:, OBS["pheromone_left"]], obs[:, OBS["pheromone_centre"]], obs[:, OBS["pheromone_right"]]],
+            [
+                obs[:, OBS["pheromone_left"]],
+                obs[:, OBS["pheromone_centre"]],
+                obs[:, OBS["pheromone_right"]],
+            ],
             axis=1,
         )
         antenna_dirs = jnp.array([self.antenna_angle, 0.0, -self.antenna_angle])
@@ -92,7 +96,9 @@ class AntRulesPolicy(Policy):
         weight = 1.0 + self.outward_weight * jnp.cos(antenna_dirs[None, :] - outward[:, None])
         best = jnp.argmax(pher * jnp.maximum(weight, 0.0), axis=1)
         on_trail = jnp.max(pher, axis=1) > self.trail_threshold
-        trail_bearing = jnp.where(facing_out, antenna_dirs[best], jnp.arctan2(jnp.sin(outward), jnp.cos(outward)))
+        trail_bearing = jnp.where(
+            facing_out, antenna_dirs[best], jnp.arctan2(jnp.sin(outward), jnp.cos(outward))
+        )
 
         # Correlated random walk.
         u = jax.random.uniform(key, (n,))
@@ -105,7 +111,9 @@ class AntRulesPolicy(Policy):
         move = jnp.where(
             carrying,
             steer(nest_bearing),
-            jnp.where(food_seen, steer(food_bearing), jnp.where(on_trail, steer(trail_bearing), wander)),
+            jnp.where(
+                food_seen, steer(food_bearing), jnp.where(on_trail, steer(trail_bearing), wander)
+            ),
         )
 
         # Obstacle avoidance overrides everything: rotate toward the side with more room.

@@ -28,6 +28,8 @@ class Scene:
     circles: np.ndarray = _field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) x, y, r
     rects: np.ndarray = _field(default_factory=lambda: np.zeros((0, 4)))  # (K, 4) x0, y0, x1, y1
     nest: tuple[float, float, float] | None = None  # x, y, radius
-    items: np.ndarray = _field(default_factory=lambda: np.zeros((0, 2)))  # (F, 2) items on the ground
+    items: np.ndarray = _field(
+        default_factory=lambda: np.zeros((0, 2))
+    )  # (F, 2) items on the ground
     title: str = ""
     lines: list[str] = _field(default_factory=list)  # short text lines (metrics) for the overlay

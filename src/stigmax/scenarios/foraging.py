@@ -130,7 +130,7 @@ class ForagingConfig:
     grid_size: int = param(64, lo=8, hi=512, doc="Pheromone cells per side.")
     coverage_cells: int = param(32, lo=4, hi=512, doc="Cells per side for exploration coverage.")
     num_food_sources: int = param(3, lo=1, hi=32, doc="Food cluster slots.")
-    items_per_source: int = param(12, lo=1, hi=256, doc="Items per food cluster.")
+    items_per_source: int = param(20, lo=1, hi=256, doc="Items per food cluster.")
     max_circle_obstacles: int = param(6, lo=0, hi=64, doc="Circular obstacle slots.")
     max_rect_obstacles: int = param(3, lo=0, hi=64, doc="Rectangular obstacle slots.")
     agent_radius: float = param(0.2, lo=0.01, hi=2.0, doc="Agent body radius, m.")
@@ -149,7 +149,7 @@ class ForagingParams:
     num_active_agents: int = param(0, lo=0, hi=4096, doc="Active agents; 0 = all slots.")
     num_active_sources: int = param(3, lo=0, hi=32, doc="Food clusters in play.")
     source_radius: float = param(1.2, lo=0.0, hi=50.0, doc="Radius items spread over, m.")
-    food_min_distance: float = param(6.0, lo=0.0, hi=500.0, doc="Cluster centre to nest, m.")
+    food_min_distance: float = param(7.0, lo=0.0, hi=500.0, doc="Cluster centre to nest, m.")
     nest_radius: float = param(1.5, lo=0.1, hi=50.0, doc="Nest radius, m.")
     num_circle_obstacles: int = param(3, lo=0, hi=64, doc="Active circular obstacles.")
     num_rect_obstacles: int = param(1, lo=0, hi=64, doc="Active rectangular obstacles.")
@@ -231,14 +231,24 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         c = self.config
         checks = [
             ("num_active_agents", params.num_active_agents, c.num_agents, "num_agents"),
-            ("num_active_sources", params.num_active_sources, c.num_food_sources, "num_food_sources"),
+            (
+                "num_active_sources",
+                params.num_active_sources,
+                c.num_food_sources,
+                "num_food_sources",
+            ),
             (
                 "num_circle_obstacles",
                 params.num_circle_obstacles,
                 c.max_circle_obstacles,
                 "max_circle_obstacles",
             ),
-            ("num_rect_obstacles", params.num_rect_obstacles, c.max_rect_obstacles, "max_rect_obstacles"),
+            (
+                "num_rect_obstacles",
+                params.num_rect_obstacles,
+                c.max_rect_obstacles,
+                "max_rect_obstacles",
+            ),
         ]
         for name, value, limit, limit_name in checks:
             if isinstance(value, int) and value > limit:
@@ -269,15 +279,24 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         src_keep = jnp.array([[nest[0], nest[1], params.food_min_distance]], jnp.float32)
         src_region = jnp.array([margin, margin, size - margin, size - margin], jnp.float32)
         sources, _ = arena.spawn_discs(
-            k_src, c.num_food_sources, 0.0, src_region, no_obstacles, size, size,
-            keep_out=src_keep, tries=32,
+            k_src,
+            c.num_food_sources,
+            0.0,
+            src_region,
+            no_obstacles,
+            size,
+            size,
+            keep_out=src_keep,
+            tries=32,
         )
         r = params.source_radius * jnp.sqrt(jax.random.uniform(k_items, (f,)))
         theta = jax.random.uniform(jax.random.fold_in(k_items, 1), (f,), maxval=2 * jnp.pi)
         owner = jnp.arange(f) // c.items_per_source
         items = sources[owner] + jnp.stack([r * jnp.cos(theta), r * jnp.sin(theta)], -1)
         items = jnp.clip(items, 0.3, size - 0.3)
-        item_status = jnp.where(owner < params.num_active_sources, ON_GROUND, UNUSED).astype(jnp.int32)
+        item_status = jnp.where(owner < params.num_active_sources, ON_GROUND, UNUSED).astype(
+            jnp.int32
+        )
 
         # Obstacles avoid the nest (with room to leave it) and the food clusters.
         keep = jnp.concatenate(
@@ -290,8 +309,15 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         if c.max_circle_obstacles:
             radii = jax.random.uniform(k_circ, (c.max_circle_obstacles,), minval=0.5, maxval=1.5)
             centres, _ = arena.spawn_discs(
-                jax.random.fold_in(k_circ, 1), c.max_circle_obstacles, 1.5, bounds, obstacles,
-                size, size, gap=0.6, keep_out=keep,
+                jax.random.fold_in(k_circ, 1),
+                c.max_circle_obstacles,
+                1.5,
+                bounds,
+                obstacles,
+                size,
+                size,
+                gap=0.6,
+                keep_out=keep,
             )
             obstacles = obstacles.replace(
                 circles=jnp.concatenate([centres, radii[:, None]], axis=1),
@@ -300,18 +326,32 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         if c.max_rect_obstacles:
             m = c.max_rect_obstacles
             long_side = jax.random.uniform(k_rect, (m,), minval=1.0, maxval=3.0)
-            short_side = jax.random.uniform(jax.random.fold_in(k_rect, 1), (m,), minval=0.4, maxval=1.0)
+            short_side = jax.random.uniform(
+                jax.random.fold_in(k_rect, 1), (m,), minval=0.4, maxval=1.0
+            )
             flip = jax.random.bernoulli(jax.random.fold_in(k_rect, 2), 0.5, (m,))
             wx = jnp.where(flip, long_side, short_side)
             wy = jnp.where(flip, short_side, long_side)
             centres, _ = arena.spawn_discs(
-                jax.random.fold_in(k_rect, 3), m, 1.6, bounds, obstacles, size, size,
-                gap=0.6, keep_out=keep,
+                jax.random.fold_in(k_rect, 3),
+                m,
+                1.6,
+                bounds,
+                obstacles,
+                size,
+                size,
+                gap=0.6,
+                keep_out=keep,
             )
             obstacles = obstacles.replace(
                 rects=jnp.stack(
-                    [centres[:, 0] - wx / 2, centres[:, 1] - wy / 2,
-                     centres[:, 0] + wx / 2, centres[:, 1] + wy / 2], axis=1
+                    [
+                        centres[:, 0] - wx / 2,
+                        centres[:, 1] - wy / 2,
+                        centres[:, 0] + wx / 2,
+                        centres[:, 1] + wy / 2,
+                    ],
+                    axis=1,
                 ),
                 rect_active=jnp.arange(m) < params.num_rect_obstacles,
             )
@@ -320,9 +360,12 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         half = params.nest_radius + 0.35 * jnp.sqrt(float(n)) * c.agent_radius / 0.2
         region = jnp.clip(
             jnp.array([nest[0] - half, nest[1] - half, nest[0] + half, nest[1] + half]),
-            c.agent_radius, size - c.agent_radius,
+            c.agent_radius,
+            size - c.agent_radius,
         )
-        pos, _ = arena.spawn_discs(k_agents, n, c.agent_radius, region, obstacles, size, size, gap=0.02)
+        pos, _ = arena.spawn_discs(
+            k_agents, n, c.agent_radius, region, obstacles, size, size, gap=0.02
+        )
         heading = jax.random.uniform(k_head, (n,), minval=-jnp.pi, maxval=jnp.pi)
 
         n_active = jnp.where(params.num_active_agents > 0, params.num_active_agents, n)
@@ -389,21 +432,23 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         v = jnp.where(alive, v_table[move], 0.0)
         w = jnp.where(alive, w_table[move], 0.0)
         pos, heading = kinematics.unicycle_step(state.pos, state.heading, v, w, 1.0)
-        pos, hit_obstacle, hit_wall = arena.push_out(
-            pos, c.agent_radius, state.obstacles, size, size
-        )
         pos, contacts = resolve_agent_collisions(
-            pos, alive, c.agent_radius, world_size=(size, size), method=self._method,
-            cap=c.grid_cap, cell_size=2.0 * c.agent_radius,
+            pos,
+            alive,
+            c.agent_radius,
+            world_size=(size, size),
+            method=self._method,
+            cap=c.grid_cap,
+            cell_size=2.0 * c.agent_radius,
         )
-        # Agent pushes can shove an agent into an obstacle or wall again: settle against the static
-        # world last, so nobody ever ends inside an obstacle.
-        pos, hit_obstacle2, hit_wall2 = arena.push_out(
+        # The static world has the last word, so no agent ever ends inside an obstacle or a wall
+        # (an agent-agent push may leave a small overlap, resolved on the next step).
+        pos, hit_obstacle, hit_wall = arena.push_out(
             pos, c.agent_radius, state.obstacles, size, size
         )
         pos = jnp.where(alive[:, None], pos, state.pos)
         heading = jnp.where(alive, heading, state.heading)
-        touching = ((contacts > 0) | hit_obstacle | hit_wall | hit_obstacle2 | hit_wall2) & alive
+        touching = ((contacts > 0) | hit_obstacle | hit_wall) & alive
         collided = touching & ~state.in_contact
 
         # Odometry: the agent integrates what it commanded, with a relative error; exact at the nest.
@@ -500,10 +545,10 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         food_prev = self._nearest_food_distance(state.pos, state.items, state.item_status, params)
         food_now = self._nearest_food_distance(pos, state.items, state.item_status, params)
         sensed = (food_prev < params.food_sense_radius) & (food_now < params.food_sense_radius)
-        shaping = (
-            params.nest_progress_reward * jnp.where(was_carrying & ~lost, nest_prev - nest_now, 0.0)
-            + params.food_progress_reward
-            * jnp.where(~was_carrying & ~picked & sensed, food_prev - food_now, 0.0)
+        shaping = params.nest_progress_reward * jnp.where(
+            was_carrying & ~lost, nest_prev - nest_now, 0.0
+        ) + params.food_progress_reward * jnp.where(
+            ~was_carrying & ~picked & sensed, food_prev - food_now, 0.0
         )
         reward = reward + jnp.where(params.shaping, params.shaping_scale * shaping, 0.0)
         team = jnp.sum(jnp.where(alive, reward, 0.0)) / jnp.maximum(jnp.sum(alive), 1)
@@ -519,8 +564,11 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
     def _visit(self, visited: Array, pos: Array, alive: Array) -> Array:
         cells = self.config.coverage_cells
         hits = field.deposit(
-            jnp.zeros((1, cells, cells), jnp.float32), pos, alive.astype(jnp.float32),
-            self.coverage_cell, mode="nearest",
+            jnp.zeros((1, cells, cells), jnp.float32),
+            pos,
+            alive.astype(jnp.float32),
+            self.coverage_cell,
+            mode="nearest",
         )[0]
         return visited | (hits > 0)
 
@@ -584,8 +632,14 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
 
         # Neighbours.
         nb = neighbours_within(
-            pos, state.alive, c.neighbour_radius, 1, world_size=(size, size),
-            cell_size=c.neighbour_radius, cap=c.grid_cap, method=self._method,
+            pos,
+            state.alive,
+            c.neighbour_radius,
+            1,
+            world_size=(size, size),
+            cell_size=c.neighbour_radius,
+            cap=c.grid_cap,
+            method=self._method,
         )
         nb_count = jnp.minimum(nb.count / 10.0, 1.0)
         nb_prox = jnp.where(nb.valid[:, 0], 1.0 - nb.dist[:, 0] / c.neighbour_radius, 0.0)
@@ -615,7 +669,8 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         return {
             "food_delivered": state.delivered.astype(jnp.float32),
             "pickups": state.pickups.astype(jnp.float32),
-            "deliveries_per_pickup": state.delivered / jnp.maximum(state.pickups, 1).astype(jnp.float32),
+            "deliveries_per_pickup": state.delivered
+            / jnp.maximum(state.pickups, 1).astype(jnp.float32),
             "collisions": state.collisions.astype(jnp.float32),
             "coverage": jnp.mean(state.visited.astype(jnp.float32)),
             "pheromone_mass": jnp.sum(state.pheromone),

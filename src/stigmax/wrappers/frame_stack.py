@@ -51,7 +51,14 @@ class FrameStack(Wrapper):
             key, state.inner, actions, params
         )
         frames = jnp.concatenate([state.frames[1:], obs[None]], axis=0)
-        return self._stacked(frames), FrameStackState(inner, frames), reward, terminated, truncated, info
+        return (
+            self._stacked(frames),
+            FrameStackState(inner, frames),
+            reward,
+            terminated,
+            truncated,
+            info,
+        )
 
     def alive_of(self, state: FrameStackState) -> Array:
         return self.env.alive_of(state.inner)

@@ -1,0 +1,294 @@
+"""The ``stigmax`` command: list, run, view, bench and demo.
+
+Every command is a thin shell over library functions (``stigmax.make``, ``make_policy``,
+``rollout.evaluate``, ``render``), so what the CLI does a script can do too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+
+def parse_overrides(pairs: list[str] | None) -> dict[str, Any]:
+    """Turns ``["key=value", ...]`` into a dict, parsing each value as YAML (numbers, booleans)."""
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise SystemExit(f"--set expects key=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def summarize(values: np.ndarray) -> dict[str, float]:
+    """Mean, standard deviation and a t-based 95% confidence interval of one metric."""
+    from scipy import stats
+
+    values = np.asarray(values, np.float64)
+    n = values.size
+    mean = float(values.mean()) if n else float("nan")
+    std = float(values.std(ddof=1)) if n > 1 else 0.0
+    half = float(stats.t.ppf(0.975, n - 1) * std / np.sqrt(n)) if n > 1 else float("nan")
+    return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Writes ``text`` to ``path`` through a temporary file, so readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def record_video(
+    env: Any, policy: Any, seed: int, path: Path, steps: int, fps: int = 20, params: Any = None
+) -> Path:
+    """Rolls out one environment for ``steps`` steps and writes the frames as MP4 or GIF."""
+    import jax
+
+    from stigmax.render.frames import render_frame
+    from stigmax.render.video import write_video
+    from stigmax.rollout import rollout_states
+
+    states = rollout_states(env, policy, jax.random.key(seed), steps, params)
+    frames = (render_frame(env.render_scene(s, params)) for s in states)
+    return write_video(frames, path, fps=fps)
+
+
+def evaluate_policies(
+    env_id: str,
+    policies: list[str],
+    episodes: int,
+    seed: int,
+    overrides: dict[str, Any],
+    conditions: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Evaluates each policy (under each named param condition) on the same episode keys."""
+    import jax
+
+    import stigmax
+    from stigmax.policies import make_policy
+    from stigmax.rollout import evaluate
+
+    env = stigmax.make(env_id, **overrides)
+    conditions = conditions or {"": {}}
+    results: dict[str, dict[str, Any]] = {}
+    for name in policies:
+        policy = make_policy(name, env)
+        for cond, changes in conditions.items():
+            params = env.replace_params(**changes)
+            t0 = time.perf_counter()
+            metrics = evaluate(env, policy, jax.random.key(seed), episodes, params)
+            label = f"{name}{'/' + cond if cond else ''}"
+            results[label] = {
+                "policy": name,
+                "condition": cond,
+                "seconds": time.perf_counter() - t0,
+                "episodes": {k: v.tolist() for k, v in metrics.items()},
+                "summary": {k: summarize(v) for k, v in metrics.items()},
+            }
+            s = results[label]["summary"][
+                "food_delivered" if "food_delivered" in metrics else "return"
+            ]
+            print(
+                f"  {label:<24} mean {s['mean']:8.2f}  95% CI [{s['ci95_low']:.2f}, {s['ci95_high']:.2f}]"
+            )
+    return results
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    import stigmax
+    from stigmax.core.registry import spec
+    from stigmax.policies import list_policies
+
+    print("environments:")
+    for env_id in stigmax.list_envs():
+        print(f"  {env_id:<16} {spec(env_id).description}")
+    print("policies:")
+    for name in list_policies():
+        print(f"  {name}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import stigmax
+    from stigmax.policies import make_policy
+
+    overrides = parse_overrides(args.set)
+    out = Path(args.out)
+    print(f"{args.env_id}: {args.policy} policy, {args.episodes} episodes, seed {args.seed}")
+    results = evaluate_policies(args.env_id, [args.policy], args.episodes, args.seed, overrides)
+    atomic_write_text(out / "metrics.json", json.dumps(results, indent=2))
+    print(f"metrics: {out / 'metrics.json'}")
+    if args.video:
+        env = stigmax.make(args.env_id, **overrides)
+        path = record_video(
+            env,
+            make_policy(args.policy, env),
+            args.seed,
+            Path(args.video),
+            args.video_steps or int(env.default_params.max_steps),
+            args.fps,
+        )
+        print(f"video: {path}")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    import jax
+
+    import stigmax
+    from stigmax.policies import make_policy
+    from stigmax.render.frames import render_frame
+    from stigmax.render.viewer import Viewer
+
+    env = stigmax.make(args.env_id, **parse_overrides(args.set))
+    policy = make_policy(args.policy, env)
+    params = env.default_params
+    step = jax.jit(lambda k, s, a: env.step(k, s, a, params))
+    act = jax.jit(policy.act)
+    key = jax.random.key(args.seed)
+    obs, state = env.reset(key, params)
+    carry = policy.init_carry(env.num_agents)
+    with Viewer(title=f"stigmax {args.env_id} ({args.policy})", fps=args.fps) as viewer:
+        for t in range(args.steps):
+            k_act, k_env = jax.random.split(jax.random.fold_in(key, t))
+            actions, carry = act(k_act, obs, carry)
+            obs, state, _, _, _, info = step(k_env, state, actions)
+            carry = policy.reset_carry(carry, info["episode_done"])
+            if not viewer.show(render_frame(env.render_scene(state, params))):
+                break
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from stigmax import bench
+
+    if args.what != "sim":
+        raise SystemExit(f"unknown benchmark {args.what!r}; available: sim")
+    grid = ((8, 1), (32, 64)) if args.quick else bench.DEFAULT_GRID
+    print(bench.machine_info())
+    print(bench.HEADER)
+    results = bench.run_grid(args.env_id, grid, repeats=args.repeats, out=Path(args.out))
+    print(bench.markdown_table(results))
+    print(f"results: {args.out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The main job on defaults: scripted swarms on foraging-v0, metrics summary and a video."""
+    import stigmax
+    from stigmax.policies import make_policy
+
+    out = Path(args.out)
+    env_id = "foraging-v0"
+    print(f"stigmax demo: {env_id}, {args.episodes} episodes per condition, seed {args.seed}")
+    conditions = {
+        "pheromone": {"pheromone_enabled": True},
+        "no-pheromone": {"pheromone_enabled": False},
+    }
+    results = evaluate_policies(
+        env_id, ["rules", "random"], args.episodes, args.seed, {}, conditions
+    )
+    atomic_write_text(out / "metrics.json", json.dumps(results, indent=2))
+    lines = [
+        f"# stigmax demo: {env_id}",
+        "",
+        f"{args.episodes} episodes per condition (the same episode keys for every row), default",
+        "parameters; team totals per episode, mean with a t-based 95% confidence interval.",
+        "",
+        "| policy | condition | food delivered | pickups | deliveries/pickup | coverage | collisions |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in results.values():
+        s = r["summary"]
+
+        def cell(k: str, s: dict = s) -> str:
+            return f"{s[k]['mean']:.2f} [{s[k]['ci95_low']:.2f}, {s[k]['ci95_high']:.2f}]"
+
+        lines.append(
+            f"| {r['policy']} | {r['condition']} | {cell('food_delivered')} | {cell('pickups')} | "
+            f"{s['deliveries_per_pickup']['mean']:.2f} | {s['coverage']['mean']:.2f} | "
+            f"{s['collisions']['mean']:.1f} |"
+        )
+    atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
+    env = stigmax.make(env_id)
+    video = record_video(
+        env,
+        make_policy("rules", env),
+        args.seed,
+        out / "foraging_rules.mp4",
+        int(env.default_params.max_steps),
+        fps=25,
+    )
+    print(f"summary: {out / 'summary.md'}\nmetrics: {out / 'metrics.json'}\nvideo:   {video}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stigmax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("list", help="registered environments and policies")
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser("run", help="roll out a policy, write metrics and optionally a video")
+    p.add_argument("env_id")
+    p.add_argument("--policy", default="rules")
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="env override (repeatable)")
+    p.add_argument("--out", default="runs/run")
+    p.add_argument("--video", help="write a video of one episode (.mp4 or .gif)")
+    p.add_argument("--video-steps", type=int, default=0, help="frames (default: one episode)")
+    p.add_argument("--fps", type=int, default=20)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("view", help="watch a policy live in a window")
+    p.add_argument("env_id")
+    p.add_argument("--policy", default="rules")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("bench", help="benchmarks: sim")
+    p.add_argument("what", choices=["sim"])
+    p.add_argument("--env-id", default="foraging-v0")
+    p.add_argument("--quick", action="store_true", help="two small configurations only")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--out", default="benchmarks/results/sim.json")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the main job on defaults")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--episodes", type=int, default=32)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from stigmax.jaxcache import enable_compilation_cache
+
+    enable_compilation_cache()
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as err:  # configuration errors: one clear line, no traceback
+        print(f"stigmax: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
