@@ -175,7 +175,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.what != "sim":
         raise SystemExit(f"unknown benchmark {args.what!r}; available: sim")
-    grid = ((8, 1), (32, 64)) if args.quick else bench.DEFAULT_GRID
+    if args.grid:
+        grid = tuple(tuple(int(x) for x in g.split("x")) for g in args.grid.split(","))
+    else:
+        grid = ((8, 1), (32, 64)) if args.quick else bench.DEFAULT_GRID
     print(bench.machine_info())
     print(bench.HEADER)
     results = bench.run_grid(args.env_id, grid, repeats=args.repeats, out=Path(args.out))
@@ -196,8 +199,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         "pheromone": {"pheromone_enabled": True},
         "no-pheromone": {"pheromone_enabled": False},
     }
+    overrides = parse_overrides(args.set)
     results = evaluate_policies(
-        env_id, ["rules", "random"], args.episodes, args.seed, {}, conditions
+        env_id, ["rules", "random"], args.episodes, args.seed, overrides, conditions
     )
     atomic_write_text(out / "metrics.json", json.dumps(results, indent=2))
     lines = [
@@ -221,7 +225,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             f"{s['collisions']['mean']:.1f} |"
         )
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
-    env = stigmax.make(env_id)
+    env = stigmax.make(env_id, **overrides)
     video = record_video(
         env,
         make_policy("rules", env),
@@ -266,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=["sim"])
     p.add_argument("--env-id", default="foraging-v0")
     p.add_argument("--quick", action="store_true", help="two small configurations only")
+    p.add_argument("--grid", help="configurations as AGENTSxENVS,... (e.g. 8x1,32x64)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--out", default="benchmarks/results/sim.json")
     p.set_defaults(func=cmd_bench)
@@ -274,6 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="env override (repeatable)")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -28,18 +28,19 @@ def _max_steps(env: MultiAgentEnv, params: Any) -> int:
 
 
 def make_evaluate(
-    env: MultiAgentEnv, policy: Policy, num_episodes: int, params: Any = None
-) -> Callable[[Array], dict[str, Array]]:
-    """Builds a jitted ``key -> metrics`` that plays ``num_episodes`` episodes to their end.
+    env: MultiAgentEnv, policy: Policy, num_episodes: int, horizon: int | None = None
+) -> Callable[..., dict[str, Array]]:
+    """Builds ``run(key, params=None) -> metrics`` that plays ``num_episodes`` episodes to their end.
 
-    Every environment runs exactly until its first episode ends (at the latest at ``max_steps``), and
-    the metrics of that episode are kept. Returns arrays of shape ``(num_episodes,)``: every entry of
-    ``info["metrics"]``, plus ``return`` (sum of rewards over agents and steps) and ``length``.
+    Every environment runs until its first episode ends, for at most ``horizon`` steps (default: the
+    env's ``max_steps``), and the metrics of that episode are kept. ``params`` is a traced argument,
+    so conditions that differ only in parameter values (pheromone on/off, noise levels) share one
+    compile. Returns arrays of shape ``(num_episodes,)``: every entry of ``info["metrics"]``, plus
+    ``return`` (sum of rewards over agents and steps) and ``length``.
     """
-    params = env.default_params if params is None else params
-    horizon = _max_steps(env, params)
+    horizon = _max_steps(env, env.default_params) if horizon is None else int(horizon)
 
-    def run(key: Array) -> dict[str, Array]:
+    def run(key: Array, params: Any) -> dict[str, Array]:
         k_reset, k_run = jax.random.split(key)
         obs, states = env.reset_batch(jax.random.split(k_reset, num_episodes), params)
         carry = jax.vmap(lambda _: policy.init_carry(env.num_agents))(jnp.arange(num_episodes))
@@ -84,14 +85,24 @@ def make_evaluate(
         )
         return {**record, "return": ret, "length": length.astype(jnp.float32)}
 
-    return jax.jit(run)
+    jitted = jax.jit(run)
+
+    def evaluate_fn(key: Array, params: Any = None) -> dict[str, Array]:
+        return jitted(key, env.default_params if params is None else params)
+
+    return evaluate_fn
 
 
 def evaluate(
     env: MultiAgentEnv, policy: Policy, key: Array, num_episodes: int, params: Any = None
 ) -> dict[str, np.ndarray]:
-    """Plays ``num_episodes`` episodes and returns per-episode metrics as numpy arrays."""
-    out = make_evaluate(env, policy, num_episodes, params)(key)
+    """Plays ``num_episodes`` episodes and returns per-episode metrics as numpy arrays.
+
+    Episodes last at most ``params.max_steps`` steps (the scan length is static, so a different
+    ``max_steps`` compiles anew).
+    """
+    params = env.default_params if params is None else params
+    out = make_evaluate(env, policy, num_episodes, _max_steps(env, params))(key, params)
     return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
 
 

@@ -75,11 +75,15 @@ def unicycle_step(
     v = jnp.clip(v, min_speed, max_speed)
     omega = jnp.clip(omega, -max_omega, max_omega)
     dtheta = omega * dt
-    small = jnp.abs(dtheta) < 1e-6
-    safe = jnp.where(small, 1.0, dtheta)
-    # sin(θ+dθ) − sin θ over dθ, and its cosine twin: the chord of the arc per unit of v·dt.
-    sx = jnp.where(small, jnp.cos(heading), (jnp.sin(heading + dtheta) - jnp.sin(heading)) / safe)
-    sy = jnp.where(small, jnp.sin(heading), (jnp.cos(heading) - jnp.cos(heading + dtheta)) / safe)
+    half = 0.5 * dtheta
+    small = jnp.abs(half) < 1e-6
+    safe = jnp.where(small, 1.0, half)
+    # The chord of the arc per unit of v·dt: (sin(θ+dθ) − sin θ)/dθ = cos(θ+dθ/2)·sin(dθ/2)/(dθ/2),
+    # and its cosine twin. The half-angle form avoids the float32 cancellation of the difference of
+    # sines, which for small turns (|dθ| ~ 1e-5) put percent-level errors on the position.
+    chord = jnp.where(small, 1.0, jnp.sin(half) / safe)
+    sx = jnp.cos(heading + half) * chord
+    sy = jnp.sin(heading + half) * chord
     step = v * dt
     new_pos = pos + jnp.stack([step * sx, step * sy], axis=-1)
     return new_pos, wrap_angle(heading + dtheta)

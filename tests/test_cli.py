@@ -1,0 +1,61 @@
+"""Tiny-budget smoke runs of every CLI command, and its error handling."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import imageio.v3 as iio
+import pytest
+
+from stigmax.cli import main, parse_overrides
+
+TINY = ["--set", "num_agents=4", "--set", "max_steps=12"]
+
+
+def test_list(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "foraging-v0" in out and "rules" in out and "random" in out
+
+
+def test_run_writes_metrics_and_video(tmp_path: Path) -> None:
+    video = tmp_path / "v.gif"
+    args = ["run", "foraging-v0", "--episodes", "2", "--out", str(tmp_path), *TINY]
+    assert main([*args, "--video", str(video), "--video-steps", "6"]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    episodes = metrics["rules"]["episodes"]
+    assert len(episodes["food_delivered"]) == 2 and all(x == 12 for x in episodes["length"])
+    assert iio.imread(video).shape[0] == 7  # the reset state and 6 steps
+
+
+def test_bad_override_is_one_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    code = main(["run", "foraging-v0", "--set", "evaporation=3", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "'evaporation' = 3.0" in err and "0.0 <= value <= 1.0" in err
+    code = main(["run", "foraging-v0", "--set", "num_agent=3", "--out", str(tmp_path)])
+    assert code == 2 and "num_agents" in capsys.readouterr().err
+
+
+def test_parse_overrides_types() -> None:
+    assert parse_overrides(["a=1", "b=0.5", "c=false", "d=x"]) == {"a": 1, "b": 0.5, "c": False, "d": "x"}
+    with pytest.raises(SystemExit):
+        parse_overrides(["novalue"])
+
+
+def test_demo_writes_summary_metrics_and_video(tmp_path: Path) -> None:
+    assert main(["demo", "--out", str(tmp_path), "--episodes", "2", *TINY]) == 0
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| rules | pheromone |" in summary and "| random | no-pheromone |" in summary
+    assert (tmp_path / "foraging_rules.mp4").stat().st_size > 0
+    assert set(json.loads((tmp_path / "metrics.json").read_text())) == {
+        "rules/pheromone", "rules/no-pheromone", "random/pheromone", "random/no-pheromone",
+    }
+
+
+def test_bench_sim_tiny(tmp_path: Path) -> None:
+    out = tmp_path / "sim.json"
+    assert main(["bench", "sim", "--grid", "4x2", "--repeats", "1", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())["results"][0]
+    assert result["num_agents"] == 4 and result["num_envs"] == 2
+    assert result["agent_steps_per_s"] > 0 and result["peak_rss_mib"] > 0
