@@ -29,7 +29,9 @@ def test_run_writes_metrics_and_video(tmp_path: Path) -> None:
     assert iio.imread(video).shape[0] == 7  # the reset state and 6 steps
 
 
-def test_bad_override_is_one_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+def test_bad_override_is_one_clear_error(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     code = main(["run", "foraging-v0", "--set", "evaporation=3", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 2 and "'evaporation' = 3.0" in err and "0.0 <= value <= 1.0" in err
@@ -38,7 +40,12 @@ def test_bad_override_is_one_clear_error(capsys: pytest.CaptureFixture[str], tmp
 
 
 def test_parse_overrides_types() -> None:
-    assert parse_overrides(["a=1", "b=0.5", "c=false", "d=x"]) == {"a": 1, "b": 0.5, "c": False, "d": "x"}
+    assert parse_overrides(["a=1", "b=0.5", "c=false", "d=x"]) == {
+        "a": 1,
+        "b": 0.5,
+        "c": False,
+        "d": "x",
+    }
     with pytest.raises(SystemExit):
         parse_overrides(["novalue"])
 
@@ -49,7 +56,10 @@ def test_demo_writes_summary_metrics_and_video(tmp_path: Path) -> None:
     assert "| rules | pheromone |" in summary and "| random | no-pheromone |" in summary
     assert (tmp_path / "foraging_rules.mp4").stat().st_size > 0
     assert set(json.loads((tmp_path / "metrics.json").read_text())) == {
-        "rules/pheromone", "rules/no-pheromone", "random/pheromone", "random/no-pheromone",
+        "rules/pheromone",
+        "rules/no-pheromone",
+        "random/pheromone",
+        "random/no-pheromone",
     }
 
 

@@ -104,12 +104,13 @@ def deposit(
             f"amounts have {amounts.shape[-1]} channels, the field has {grid.shape[0]}"
         )
     flat, weights = _corners(points, spatial, cell_size, mode)  # (K·N,), (K·N,)
-    updates = jnp.tile(amounts.astype(jnp.float32).T, (1, flat.shape[0] // points.shape[0]))
-    added = jnp.zeros((grid.shape[0], int(np.prod(spatial))), jnp.float32)
-    added = added.at[:, flat].add(updates * weights[None, :]).reshape(grid.shape)
+    corners = flat.shape[0] // points.shape[0]
     if open_mask is not None:
-        added = added * open_mask[None].astype(added.dtype)
-    return grid + added
+        weights = weights * open_mask.reshape(-1)[flat].astype(jnp.float32)
+    updates = jnp.tile(amounts.astype(jnp.float32).T, (1, corners)) * weights[None, :]
+    # Scatter straight into the grid: no zero grid to build and add (a full extra pass each).
+    flat_grid = grid.reshape(grid.shape[0], -1)
+    return flat_grid.at[:, flat].add(updates).reshape(grid.shape)
 
 
 def evaporate(grid: Array, rate: Array | float) -> Array:
@@ -132,21 +133,46 @@ def diffuse(grid: Array, rate: Array | float, open_mask: Array | None = None) ->
         The diffused grid; its total equals the input's up to float rounding.
     """
     spatial = _spatial_shape(grid)
-    open_f = None if open_mask is None else open_mask.astype(grid.dtype)
-    out = grid
+    open_f = None if open_mask is None else open_mask.astype(grid.dtype)[None]
+    change = jnp.zeros_like(grid)
     for k in range(len(spatial)):
         axis = k + 1
-        flux = rate * jnp.diff(grid, axis=axis)  # flow from cell i+1 into cell i
-        if open_f is not None:
-            lo = jax.lax.slice_in_dim(open_f, 0, spatial[k] - 1, axis=k)
-            hi = jax.lax.slice_in_dim(open_f, 1, spatial[k], axis=k)
-            flux = flux * (lo * hi)[None]
-        pad_after = [(0, 0)] * grid.ndim
-        pad_before = [(0, 0)] * grid.ndim
-        pad_after[axis] = (0, 1)
-        pad_before[axis] = (1, 0)
-        out = out + jnp.pad(flux, pad_after) - jnp.pad(flux, pad_before)
-    return out
+        size = spatial[k]
+        # Neighbour values with the edge repeated: the difference is 0 across the grid border, so
+        # the border is a no-flux wall without padding passes. One fused elementwise expression.
+        after = jnp.concatenate(
+            [
+                jax.lax.slice_in_dim(grid, 1, size, axis=axis),
+                jax.lax.slice_in_dim(grid, size - 1, size, axis=axis),
+            ],
+            axis=axis,
+        )
+        before = jnp.concatenate(
+            [
+                jax.lax.slice_in_dim(grid, 0, 1, axis=axis),
+                jax.lax.slice_in_dim(grid, 0, size - 1, axis=axis),
+            ],
+            axis=axis,
+        )
+        if open_f is None:
+            change = change + (after - grid) + (before - grid)
+        else:
+            open_after = jnp.concatenate(
+                [
+                    jax.lax.slice_in_dim(open_f, 1, size, axis=axis),
+                    jnp.zeros_like(jax.lax.slice_in_dim(open_f, 0, 1, axis=axis)),
+                ],
+                axis=axis,
+            )
+            open_before = jnp.concatenate(
+                [
+                    jnp.zeros_like(jax.lax.slice_in_dim(open_f, 0, 1, axis=axis)),
+                    jax.lax.slice_in_dim(open_f, 0, size - 1, axis=axis),
+                ],
+                axis=axis,
+            )
+            change = change + open_f * (open_after * (after - grid) + open_before * (before - grid))
+    return grid + rate * change
 
 
 def sample_points(grid: Array, points: Array, cell_size: Array | float) -> Array:

@@ -80,7 +80,7 @@ def unicycle_step(
     safe = jnp.where(small, 1.0, half)
     # The chord of the arc per unit of v·dt: (sin(θ+dθ) − sin θ)/dθ = cos(θ+dθ/2)·sin(dθ/2)/(dθ/2),
     # and its cosine twin. The half-angle form avoids the float32 cancellation of the difference of
-    # sines, which for small turns (|dθ| ~ 1e-5) put percent-level errors on the position.
+    # sines, which for small turns put errors of a few % of the step (dθ = 2e-6), 0.2% (1e-5) on it.
     chord = jnp.where(small, 1.0, jnp.sin(half) / safe)
     sx = jnp.cos(heading + half) * chord
     sy = jnp.sin(heading + half) * chord

@@ -117,6 +117,18 @@ NUM_MOVES = 5
 RAY_ANGLES = np.deg2rad(np.array([-60.0, -30.0, 0.0, 30.0, 60.0], np.float32))
 _NOISY = slice(1, 20)  # features that come from sensors
 
+
+def pairwise_sq_dist(a: Array, b: Array) -> Array:
+    """Squared distances ``(A, B)`` between point sets, x and y kept apart.
+
+    Broadcasting ``a[:, None] - b[None]`` builds an ``(A, B, 2)`` tensor; separate coordinates fuse
+    into one pass (4-8x faster on CPU, PERFORMANCE.md).
+    """
+    return (a[:, 0, None] - b[None, :, 0]) ** 2 + (a[:, 1, None] - b[None, :, 1]) ** 2
+
+
+_FAR2 = 1e12  # squared distance standing for 'no item on the ground' (kept finite)
+
 # Item status codes.
 ON_GROUND, CARRIED, DELIVERED, UNUSED = 0, 1, 2, 3
 
@@ -205,6 +217,7 @@ class ForagingState(EnvState):
     pickups: Array  # () int32 pickups this episode
     collisions: Array  # () int32 new contacts this episode
     last_obs: Array  # (N, 23) observation of the last step without noise (for global_state)
+    food_dist: Array  # (N,) distance to the nearest item on the ground (for shaping)
 
 
 class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
@@ -406,9 +419,10 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
             pickups=jnp.zeros((), jnp.int32),
             collisions=jnp.zeros((), jnp.int32),
             last_obs=jnp.zeros((n, NUM_OBS), jnp.float32),
+            food_dist=jnp.zeros((n,), jnp.float32),
         )
-        obs_clean = self._observe(state, params)
-        state = state.replace(last_obs=obs_clean)
+        obs_clean, food_dist = self._observe(state, params)
+        state = state.replace(last_obs=obs_clean, food_dist=food_dist)
         obs = self._add_noise(jax.random.fold_in(key, 7), obs_clean, params)
         return obs, state
 
@@ -472,8 +486,13 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         carrying = carried >= 0
 
         # Pickup: each empty agent claims its nearest item within reach; ties go to the lowest index.
-        d2 = jnp.sum((pos[:, None, :] - items[None, :, :]) ** 2, -1)  # (N, F)
+        d2 = pairwise_sq_dist(pos, items)  # (N, F)
         on_ground = status == ON_GROUND
+        # Distance to the nearest item on the ground after moving, before anyone picks up: with
+        # state.food_dist (the same before moving) it gives the searcher's progress for shaping.
+        food_now = jnp.sqrt(
+            jnp.minimum(jnp.min(jnp.where(on_ground[None], d2, jnp.inf), axis=1), _FAR2)
+        )
         reach = (d2 <= params.pickup_radius**2) & on_ground[None] & (now_alive & ~carrying)[:, None]
         want = jnp.argmin(jnp.where(reach, d2, jnp.inf), axis=1)
         has_want = jnp.any(reach, axis=1)
@@ -528,8 +547,8 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
             pickups=pickups_total,
             collisions=collisions_total,
         )
-        obs_clean = self._observe(new_state, params)
-        new_state = new_state.replace(last_obs=obs_clean)
+        obs_clean, food_dist = self._observe(new_state, params)
+        new_state = new_state.replace(last_obs=obs_clean, food_dist=food_dist)
         obs = self._add_noise(k_noise, obs_clean, params)
 
         # Rewards.
@@ -542,8 +561,7 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         nest_prev = jnp.sqrt(jnp.sum((state.pos - state.nest) ** 2, -1))
         nest_now = jnp.sqrt(jnp.sum((pos - state.nest) ** 2, -1))
         was_carrying = state.carried >= 0
-        food_prev = self._nearest_food_distance(state.pos, state.items, state.item_status, params)
-        food_now = self._nearest_food_distance(pos, state.items, state.item_status, params)
+        food_prev = state.food_dist
         sensed = (food_prev < params.food_sense_radius) & (food_now < params.food_sense_radius)
         shaping = params.nest_progress_reward * jnp.where(
             was_carrying & ~lost, nest_prev - nest_now, 0.0
@@ -563,28 +581,17 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
     # ------------------------------------------------------------------ helpers
     def _visit(self, visited: Array, pos: Array, alive: Array) -> Array:
         cells = self.config.coverage_cells
-        hits = field.deposit(
-            jnp.zeros((1, cells, cells), jnp.float32),
-            pos,
-            alive.astype(jnp.float32),
-            self.coverage_cell,
-            mode="nearest",
-        )[0]
-        return visited | (hits > 0)
-
-    def _nearest_food_distance(
-        self, pos: Array, items: Array, status: Array, params: ForagingParams
-    ) -> Array:
-        d2 = jnp.sum((pos[:, None, :] - items[None, :, :]) ** 2, -1)
-        d2 = jnp.where((status == ON_GROUND)[None], d2, jnp.inf)
-        return jnp.sqrt(jnp.min(d2, axis=1))
+        idx = field.point_to_cell(pos, self.coverage_cell, (cells, cells))
+        flat = jnp.where(alive, idx[:, 0] * cells + idx[:, 1], cells * cells)  # dead: dropped
+        return visited.reshape(-1).at[flat].set(True, mode="drop").reshape(cells, cells)
 
     def _add_noise(self, key: Array, obs: Array, params: ForagingParams) -> Array:
         noisy = add_noise(key, obs[:, _NOISY], params.sensor_noise)
         return obs.at[:, _NOISY].set(noisy)
 
-    def _observe(self, state: ForagingState, params: ForagingParams) -> Array:
-        """The 23 noiseless features of every agent (see the module docstring)."""
+    def _observe(self, state: ForagingState, params: ForagingParams) -> tuple[Array, Array]:
+        """The 23 noiseless features of every agent (see the module docstring), and the distance
+        from each agent to the nearest item on the ground anywhere (used for shaping)."""
         c = self.config
         size = c.arena_size
         pos, heading = state.pos, state.heading
@@ -607,14 +614,16 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
             return y / norm, x / norm
 
         # Food sensor.
-        delta = state.items[None, :, :] - pos[:, None, :]
-        d2 = jnp.sum(delta**2, -1)
-        visible = (state.item_status == ON_GROUND)[None] & (d2 <= params.food_sense_radius**2)
-        nearest = jnp.argmin(jnp.where(visible, d2, jnp.inf), axis=1)
-        seen = jnp.any(visible, axis=1)
-        fvec = jnp.take_along_axis(delta, nearest[:, None, None], axis=1)[:, 0]
+        d2 = pairwise_sq_dist(pos, state.items)
+        ground = (state.item_status == ON_GROUND)[None]
+        d2_ground = jnp.where(ground, d2, jnp.inf)
+        nearest = jnp.argmin(d2_ground, axis=1)
+        f_d2 = jnp.min(d2_ground, axis=1)
+        visible = d2_ground <= params.food_sense_radius**2
+        seen = f_d2 <= params.food_sense_radius**2
+        fvec = state.items[nearest] - pos
         f_sin, f_cos = bearing(fvec)
-        f_dist = jnp.sqrt(jnp.take_along_axis(d2, nearest[:, None], axis=1)[:, 0])
+        f_dist = jnp.sqrt(jnp.where(seen, f_d2, 0.0))
         f_prox = jnp.where(seen, 1.0 - f_dist / jnp.maximum(params.food_sense_radius, 1e-6), 0.0)
         f_density = jnp.minimum(jnp.sum(visible, axis=1) / 10.0, 1.0)
 
@@ -663,7 +672,8 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
             (state.lin_vel / jnp.maximum(params.speed, 1e-6))[:, None],
             (state.ang_vel / jnp.maximum(params.sharp_turn, 1e-6))[:, None],
         ]
-        return jnp.concatenate(cols, axis=1).astype(jnp.float32)
+        obs = jnp.concatenate(cols, axis=1).astype(jnp.float32)
+        return obs, jnp.sqrt(jnp.minimum(f_d2, _FAR2)).astype(jnp.float32)
 
     def _metrics(self, state: ForagingState) -> dict[str, Array]:
         return {
@@ -692,7 +702,7 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         alive = state.alive.astype(jnp.float32)
         n_alive = jnp.maximum(jnp.sum(alive), 1.0)
         used = jnp.maximum(jnp.sum(state.item_status != UNUSED), 1)
-        d2 = jnp.sum((state.pos[:, None] - state.items[None]) ** 2, -1)
+        d2 = pairwise_sq_dist(state.pos, state.items)
         d2 = jnp.where((state.item_status == ON_GROUND)[None], d2, jnp.inf)
         nearest = jnp.argmin(d2, axis=1)
         any_ground = jnp.any(state.item_status == ON_GROUND)
