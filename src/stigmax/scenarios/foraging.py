@@ -150,7 +150,12 @@ class ForagingConfig:
     neighbour_method: str = param(
         "auto", choices=("auto", "allpairs", "grid"), doc="Neighbour/collision queries."
     )
-    grid_cap: int = param(16, lo=1, hi=256, doc="Agents per spatial-hash cell (grid method).")
+    grid_cap: int = param(
+        16, lo=1, hi=256, doc="Agents kept per neighbour-grid cell (cell = neighbour_radius)."
+    )
+    collision_cap: int = param(
+        6, lo=1, hi=256, doc="Agents kept per collision-grid cell (cell = 2 agent radii)."
+    )
 
 
 @struct.dataclass
@@ -452,7 +457,7 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
             c.agent_radius,
             world_size=(size, size),
             method=self._method,
-            cap=c.grid_cap,
+            cap=c.collision_cap,
             cell_size=2.0 * c.agent_radius,
         )
         # The static world has the last word, so no agent ever ends inside an obstacle or a wall

@@ -1,0 +1,417 @@
+"""Network building blocks for (recurrent) MAPPO: MLP torso, GRU with resets, action and value heads.
+
+Written once so every trainer shares the same recurrent cell, the same reset convention and the same
+action distribution (JaxMARL copied its ``ScannedRNN`` into 14 files and a done-alignment fix reached one).
+Defaults follow the MAPPO reference implementation (see ``shared/MAPPO_NOTES.md``): input LayerNorm,
+Linear → ReLU → LayerNorm blocks of width 64, orthogonal init (ReLU gain), one GRU with orthogonal weights
+and LayerNorm on its output, policy head gain 0.01, value head gain 1, invalid actions at logit −1e10.
+
+Call conventions, shared by every actor and critic here:
+
+* Sequences are **time-major**: ``xs (T, B, F)``, ``resets (T, B)`` bool, where ``B`` is any flattened
+  batch of (environment, agent) pairs.
+* The carry is explicit: ``(carry (B, H), xs, resets) -> (carry, outputs)``. Feed-forward models take and
+  return a ``(B, 0)`` carry untouched, so a trainer stores and chunks hidden states the same way for both.
+* ``step(carry, x (B, F), reset (B,))`` is the one-step form used while acting; it uses the same
+  parameters as the sequence form (``model.apply(params, ..., method="step")``).
+
+# Important: the reset convention. ``resets[t]`` is True when ``xs[t]`` is the *first* observation of an
+# episode, i.e. the ``done`` of the *previous* step (``info["episode_done"]`` at ``t - 1``, broadcast to the
+# agents; for ``t = 0`` the last done of the previous rollout, True at the very start). Where it is True,
+# the carry is replaced by zeros *before* the cell reads ``xs[t]``, so the output at ``t`` is independent of
+# everything before ``t``. The ``done`` *after* a step masks the bootstrap in GAE instead
+# (:func:`stigmax.algos.ppo_core.gae`). For chunked training store, at every step, the carry that was
+# *passed into* ``step`` (before the reset is applied): a chunk started from it with the chunk's own
+# ``resets`` reproduces the rollout exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Array = jax.Array
+Initializer = Callable[..., Array]
+
+RELU_GAIN = math.sqrt(2.0)
+"""Orthogonal-init gain that keeps activations' scale through a ReLU layer."""
+POLICY_GAIN = 0.01
+"""Policy-head gain: near-uniform initial policies, so early updates do not collapse exploration."""
+VALUE_GAIN = 1.0
+"""Value-head gain."""
+INVALID_LOGIT = -1e10
+"""Logit given to invalid actions. Finite, unlike ``-inf``, so entropies and gradients stay finite."""
+_PAD_LOGIT = -2e10
+"""Logit of the padding slots of a sub-action with fewer choices than the largest one. Below
+:data:`INVALID_LOGIT` so padding stays impossible even if every real choice of a sub-action is masked."""
+
+_ACTIVATIONS: dict[str, tuple[Callable[[Array], Array], float]] = {
+    "relu": (nn.relu, RELU_GAIN),
+    "tanh": (nn.tanh, 5.0 / 3.0),
+    "elu": (nn.elu, 1.0),
+    "gelu": (nn.gelu, 1.0),
+}
+
+
+def orthogonal(gain: float = 1.0) -> Initializer:
+    """Orthogonal kernel initializer scaled by ``gain``: ``W^T W = gain² I`` when ``in >= out``."""
+    return nn.initializers.orthogonal(scale=gain)
+
+
+def activation_by_name(name: str) -> tuple[Callable[[Array], Array], float]:
+    """Returns ``(activation, orthogonal gain)`` for ``name``.
+
+    Raises:
+        ValueError: naming the allowed activations when ``name`` is unknown.
+    """
+    if name not in _ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r}; allowed: {', '.join(sorted(_ACTIVATIONS))}")
+    return _ACTIVATIONS[name]
+
+
+# ------------------------------------------------------------------------------------------ torso
+class MLP(nn.Module):
+    """Optional input LayerNorm, then ``Dense → activation → LayerNorm`` blocks.
+
+    The input LayerNorm stands in for observation normalisation (MAPPO's ``feature_norm``); the per-block
+    LayerNorm keeps activations on one scale however the observation features are scaled.
+
+    Attributes:
+        hidden: width of each block, e.g. ``(64, 64)``.
+        activation: one of ``relu``, ``tanh``, ``elu``, ``gelu``; sets the init gain too.
+        layer_norm: LayerNorm after each block's activation.
+        input_norm: LayerNorm on the raw input.
+    """
+
+    hidden: Sequence[int]
+    activation: str = "relu"
+    layer_norm: bool = True
+    input_norm: bool = True
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        """``x (..., F) -> (..., hidden[-1])``; any leading axes."""
+        act, gain = activation_by_name(self.activation)
+        if self.input_norm:
+            x = nn.LayerNorm(name="input_norm")(x)
+        for i, width in enumerate(self.hidden):
+            x = nn.Dense(
+                width,
+                kernel_init=orthogonal(gain),
+                bias_init=nn.initializers.zeros,
+                name=f"dense_{i}",
+            )(x)
+            x = act(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"norm_{i}")(x)
+        return x
+
+
+# ------------------------------------------------------------------------------------------ GRU
+class _ResetGRUCell(nn.Module):
+    """One GRU step that first zeroes the carry where ``reset`` is set (see the module docstring)."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, carry: Array, inputs: tuple[Array, Array]) -> tuple[Array, Array]:
+        x, reset = inputs  # (B, F), (B,) bool
+        carry = jnp.where(reset[..., None], jnp.zeros_like(carry), carry)  # (B, H)
+        carry, _ = nn.GRUCell(
+            features=self.hidden,
+            kernel_init=orthogonal(1.0),
+            recurrent_kernel_init=orthogonal(1.0),
+            bias_init=nn.initializers.zeros,
+            name="gru",
+        )(carry, x)
+        return carry, carry  # the raw hidden state is both the next carry and the output
+
+
+class ResetGRU(nn.Module):
+    """A GRU scanned over time that resets its carry at episode starts; LayerNorm on its output.
+
+    The carry stays the raw GRU state (LayerNorm is applied to the outputs only, as in the MAPPO
+    reference), so a stored carry resumes the sequence exactly.
+
+    Attributes:
+        hidden: size ``H`` of the hidden state.
+    """
+
+    hidden: int
+
+    def setup(self) -> None:
+        self.cell = _ResetGRUCell(self.hidden)
+        self.norm = nn.LayerNorm()
+
+    def __call__(self, carry: Array, xs: Array, resets: Array) -> tuple[Array, Array]:
+        """Runs the cell over a sequence.
+
+        Args:
+            carry: ``(B, H)`` hidden state before ``xs[0]`` (before its reset is applied).
+            xs: ``(T, B, F)`` inputs.
+            resets: ``(T, B)`` bool, True where ``xs[t]`` starts an episode: the carry is zeroed before
+                the cell reads ``xs[t]``.
+
+        Returns:
+            ``(carry (B, H), ys (T, B, H))``: the carry after the last step and the normalised outputs.
+        """
+
+        def body(cell: _ResetGRUCell, c: Array, inp: tuple[Array, Array]) -> tuple[Array, Array]:
+            return cell(c, inp)
+
+        # Lifted scan over the shared submodule: one set of parameters for every step and for `step`.
+        scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False})
+        carry, hs = scan(self.cell, carry, (xs, resets))  # (B, H), (T, B, H)
+        return carry, self.norm(hs)
+
+    def step(self, carry: Array, x: Array, reset: Array) -> tuple[Array, Array]:
+        """One step for acting: ``carry (B, H), x (B, F), reset (B,) -> (carry (B, H), y (B, H))``."""
+        carry, h = self.cell(carry, (x, reset))
+        return carry, self.norm(h)
+
+    @staticmethod
+    def initialize_carry(batch: int, hidden: int) -> Array:
+        """Zero hidden state ``(batch, hidden)`` float32, the state a reset restores."""
+        return jnp.zeros((batch, hidden), jnp.float32)
+
+
+# ------------------------------------------------------------------------------------------ heads
+@struct.dataclass
+class MultiCategorical:
+    """Independent categoricals, one per sub-action of a MultiDiscrete space, in one padded array.
+
+    Written here instead of wrapping distrax so that one array holds all sub-actions (one
+    ``log_softmax`` for all, any leading axes, a plain pytree that leaves ``jit``), and no dependency
+    beyond flax is needed. Sub-actions with fewer choices than the largest are padded with
+    impossible logits, so padding is never sampled and adds nothing to the entropy.
+    """
+
+    logits: Array  # (..., K, max_n) float32, invalid and padding entries very negative
+
+    @property
+    def log_probs(self) -> Array:
+        """Normalised log-probabilities ``(..., K, max_n)``."""
+        return jax.nn.log_softmax(self.logits, axis=-1)
+
+    def sample(self, key: Array) -> Array:
+        """Draws actions ``(..., K)`` int32."""
+        return jax.random.categorical(key, self.logits, axis=-1).astype(jnp.int32)
+
+    def log_prob(self, actions: Array) -> Array:
+        """Joint log-probability ``(...)`` of ``actions (..., K)``: the sum over sub-actions."""
+        picked = jnp.take_along_axis(
+            self.log_probs, actions[..., None].astype(jnp.int32), axis=-1
+        )  # (..., K, 1)
+        return jnp.sum(picked[..., 0], axis=-1)
+
+    def entropy(self) -> Array:
+        """Joint entropy ``(...)``: the sum of the sub-actions' entropies (they are independent)."""
+        logp = self.log_probs
+        # exp(−1e10) is exactly 0, so invalid and padding entries contribute 0 · (−1e10) = 0, not NaN.
+        return -jnp.sum(jnp.exp(logp) * logp, axis=(-2, -1))
+
+    def mode(self) -> Array:
+        """Most likely actions ``(..., K)`` int32 (greedy evaluation)."""
+        return jnp.argmax(self.logits, axis=-1).astype(jnp.int32)
+
+
+class CategoricalHead(nn.Module):
+    """Linear head to a :class:`MultiCategorical` over a MultiDiscrete action space.
+
+    Attributes:
+        num_actions: choices per sub-action, ``nvec`` of the space; ``(n,)`` for a Discrete space, whose
+            actions then have shape ``(..., 1)``.
+    """
+
+    num_actions: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x: Array, action_mask: Array | None = None) -> MultiCategorical:
+        """Builds the distribution.
+
+        Args:
+            x: ``(..., F)`` features.
+            action_mask: optional ``(..., sum(num_actions))`` bool, the sub-actions' choices concatenated
+                (as a MultiDiscrete mask usually comes); False marks an invalid choice, whose logit
+                becomes :data:`INVALID_LOGIT`.
+
+        Returns:
+            A :class:`MultiCategorical` with logits ``(..., K, max(num_actions))``.
+        """
+        nvec = tuple(int(n) for n in self.num_actions)
+        flat = nn.Dense(
+            sum(nvec), kernel_init=orthogonal(POLICY_GAIN), bias_init=nn.initializers.zeros
+        )(x)  # (..., sum(nvec))
+        if action_mask is not None:
+            flat = jnp.where(action_mask, flat, INVALID_LOGIT)
+        width = max(nvec)
+        groups, start = [], 0
+        for n in nvec:
+            part = flat[..., start : start + n]
+            pad = [(0, 0)] * (part.ndim - 1) + [(0, width - n)]
+            groups.append(jnp.pad(part, pad, constant_values=_PAD_LOGIT))
+            start += n
+        return MultiCategorical(logits=jnp.stack(groups, axis=-2))  # (..., K, max_n)
+
+
+class ValueHead(nn.Module):
+    """Linear value head with gain 1: ``(..., F) -> (...)``."""
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        v = nn.Dense(1, kernel_init=orthogonal(VALUE_GAIN), bias_init=nn.initializers.zeros)(x)
+        return v[..., 0]
+
+
+# ------------------------------------------------------------------------------------------ models
+def _no_carry(batch: int) -> Array:
+    return jnp.zeros((batch, 0), jnp.float32)
+
+
+class RecurrentActor(nn.Module):
+    """MLP → :class:`ResetGRU` → :class:`CategoricalHead`; one network shared by all agents.
+
+    Attributes:
+        num_actions: ``nvec`` of the (Multi)Discrete action space.
+        hidden: width of the MLP blocks and of the GRU state.
+        mlp_layers: number of MLP blocks before the GRU (the reference's ``fc1`` plus ``layer_N = 1``).
+        activation: MLP activation name.
+    """
+
+    num_actions: Sequence[int]
+    hidden: int = 64
+    mlp_layers: int = 2
+    activation: str = "relu"
+
+    def setup(self) -> None:
+        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
+        self.rnn = ResetGRU(self.hidden)
+        self.head = CategoricalHead(self.num_actions)
+
+    def __call__(
+        self, carry: Array, obs: Array, resets: Array, action_mask: Array | None = None
+    ) -> tuple[Array, MultiCategorical]:
+        """``carry (B, H), obs (T, B, F), resets (T, B)[, mask (T, B, sum(n))] -> (carry, dist (T, B))``."""
+        carry, h = self.rnn(carry, self.torso(obs), resets)  # (B, H), (T, B, H)
+        return carry, self.head(h, action_mask)
+
+    def step(
+        self, carry: Array, obs: Array, reset: Array, action_mask: Array | None = None
+    ) -> tuple[Array, MultiCategorical]:
+        """``carry (B, H), obs (B, F), reset (B,)[, mask (B, sum(n))] -> (carry, dist (B,))``."""
+        carry, h = self.rnn.step(carry, self.torso(obs), reset)
+        return carry, self.head(h, action_mask)
+
+    def initialize_carry(self, batch: int) -> Array:
+        """Zero carry ``(batch, hidden)``."""
+        return ResetGRU.initialize_carry(batch, self.hidden)
+
+
+class FeedForwardActor(nn.Module):
+    """MLP → :class:`CategoricalHead`, with the recurrent call convention (a ``(B, 0)`` carry).
+
+    Attributes:
+        num_actions: ``nvec`` of the (Multi)Discrete action space.
+        hidden: width of the MLP blocks.
+        mlp_layers: number of MLP blocks.
+        activation: MLP activation name.
+    """
+
+    num_actions: Sequence[int]
+    hidden: int = 64
+    mlp_layers: int = 2
+    activation: str = "relu"
+
+    def setup(self) -> None:
+        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
+        self.head = CategoricalHead(self.num_actions)
+
+    def __call__(
+        self, carry: Array, obs: Array, resets: Array, action_mask: Array | None = None
+    ) -> tuple[Array, MultiCategorical]:
+        """Same as :meth:`RecurrentActor.__call__`; ``carry`` is returned untouched, ``resets`` unused."""
+        del resets
+        return carry, self.head(self.torso(obs), action_mask)
+
+    def step(
+        self, carry: Array, obs: Array, reset: Array, action_mask: Array | None = None
+    ) -> tuple[Array, MultiCategorical]:
+        """Same as :meth:`RecurrentActor.step`."""
+        del reset
+        return carry, self.head(self.torso(obs), action_mask)
+
+    def initialize_carry(self, batch: int) -> Array:
+        """Empty carry ``(batch, 0)``."""
+        return _no_carry(batch)
+
+
+class RecurrentCritic(nn.Module):
+    """MLP → :class:`ResetGRU` → :class:`ValueHead`, on (agent-specific) global state.
+
+    A separate network from the actor, on purpose: JaxMARL's MAPPO critic once applied the actor.
+
+    Attributes:
+        hidden: width of the MLP blocks and of the GRU state.
+        mlp_layers: number of MLP blocks before the GRU.
+        activation: MLP activation name.
+    """
+
+    hidden: int = 64
+    mlp_layers: int = 2
+    activation: str = "relu"
+
+    def setup(self) -> None:
+        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
+        self.rnn = ResetGRU(self.hidden)
+        self.head = ValueHead()
+
+    def __call__(self, carry: Array, state: Array, resets: Array) -> tuple[Array, Array]:
+        """``carry (B, H), state (T, B, F), resets (T, B) -> (carry (B, H), values (T, B))``."""
+        carry, h = self.rnn(carry, self.torso(state), resets)
+        return carry, self.head(h)
+
+    def step(self, carry: Array, state: Array, reset: Array) -> tuple[Array, Array]:
+        """``carry (B, H), state (B, F), reset (B,) -> (carry (B, H), values (B,))``."""
+        carry, h = self.rnn.step(carry, self.torso(state), reset)
+        return carry, self.head(h)
+
+    def initialize_carry(self, batch: int) -> Array:
+        """Zero carry ``(batch, hidden)``."""
+        return ResetGRU.initialize_carry(batch, self.hidden)
+
+
+class FeedForwardCritic(nn.Module):
+    """MLP → :class:`ValueHead`, with the recurrent call convention (a ``(B, 0)`` carry).
+
+    Attributes:
+        hidden: width of the MLP blocks.
+        mlp_layers: number of MLP blocks.
+        activation: MLP activation name.
+    """
+
+    hidden: int = 64
+    mlp_layers: int = 2
+    activation: str = "relu"
+
+    def setup(self) -> None:
+        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
+        self.head = ValueHead()
+
+    def __call__(self, carry: Array, state: Array, resets: Array) -> tuple[Array, Array]:
+        """Same as :meth:`RecurrentCritic.__call__`; ``carry`` is returned untouched."""
+        del resets
+        return carry, self.head(self.torso(state))
+
+    def step(self, carry: Array, state: Array, reset: Array) -> tuple[Array, Array]:
+        """Same as :meth:`RecurrentCritic.step`."""
+        del reset
+        return carry, self.head(self.torso(state))
+
+    def initialize_carry(self, batch: int) -> Array:
+        """Empty carry ``(batch, 0)``."""
+        return _no_carry(batch)
