@@ -89,7 +89,7 @@ def gae(
     deltas = rewards + gamma * not_done * next_values - values  # (T, B)
     carry_on = not_done
     if truncated is not None:
-        carry_on = carry_on * (1.0 - 0*truncated.astype(jnp.float32))
+        carry_on = carry_on * (1.0 - truncated.astype(jnp.float32))
     discounts = gamma * lam * carry_on  # (T, B)
 
     def backward(next_adv: Array, step: tuple[Array, Array]) -> tuple[Array, Array]:

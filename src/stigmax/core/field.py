@@ -179,26 +179,14 @@ def sample_points(grid: Array, points: Array, cell_size: Array | float) -> Array
     """Bilinear (trilinear in 3-D) reads at ``points``: ``(N, C)``.
 
     Between cell centres the value is interpolated; beyond the outermost centres it is the edge
-    cell's value.
+    cell's value. The same corner cells and weights as :func:`deposit`, so reading is the adjoint
+    of writing.
     """
     spatial = _spatial_shape(grid)
-    d = len(spatial)
-    lows, fracs = [], []
-    for k in range(d):
-        u = points[:, d - 1 - k] / cell_size - 0.5
-        i0 = jnp.floor(u)
-        fracs.append((u - i0).astype(jnp.float32))
-        lows.append(i0.astype(jnp.int32))
-    out = jnp.zeros((points.shape[0], grid.shape[0]), jnp.float32)
-    for corner in range(2**d):
-        idx, w = [], jnp.ones(points.shape[:1], jnp.float32)
-        for k in range(d):
-            bit = (corner >> k) & 1
-            idx.append(jnp.clip(lows[k] + bit, 0, spatial[k] - 1))
-            w = w * (fracs[k] if bit else 1.0 - fracs[k])
-        vals = grid[(slice(None), *idx)]  # (C, N)
-        out = out + vals.T * w[:, None]
-    return out
+    flat, weights = _corners(points, spatial, cell_size, "bilinear")  # (K·N,)
+    vals = grid.reshape(grid.shape[0], -1)[:, flat] * weights[None, :]  # (C, K·N)
+    corners = flat.shape[0] // points.shape[0]
+    return jnp.sum(vals.reshape(grid.shape[0], corners, -1), axis=1).T
 
 
 def point_to_cell(points: Array, cell_size: Array | float, spatial: tuple[int, ...]) -> Array:

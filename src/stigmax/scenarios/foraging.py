@@ -45,9 +45,10 @@ Observation (per agent, 23 float32 features, local only; :data:`OBS_FEATURES`):
 
     ``s`` is ``pheromone_scale``. Sensor noise adds N(0, ``sensor_noise``²) to features 1–19. With the
     pheromone off, deposits do nothing and features 1–4 read zero (plus noise). Odometry integrates
-    the agent's own commanded motion with multiplicative error ``odometry_noise`` and recalibrates at
-    the nest, as an ant does; with the default 0 it is exact. The :class:`FrameStack` wrapper gives the
-    source's 3-frame, 69-feature input.
+    the agent's own commanded motion with multiplicative wheel error ``odometry_noise`` and is reset to
+    the true position inside the nest, as an ant recalibrates at home. Like wheel encoders, it does not
+    see pushes from collisions, so a shoved or blocked agent's estimate drifts even with zero noise
+    until it is home again. The :class:`FrameStack` wrapper gives the source's 3-frame, 69-feature input.
 
 Rewards (per agent; ``team_reward`` mixes in the team mean):
     pickup +6 to the agent that picks up; delivery +30 to the agent that drops an item in the nest;

@@ -1,0 +1,206 @@
+"""Network blocks: init, the GRU reset convention, scanned vs stepped, MultiDiscrete heads, masking."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stigmax.nets import (
+    MLP,
+    CategoricalHead,
+    FeedForwardActor,
+    FeedForwardCritic,
+    MultiCategorical,
+    RecurrentActor,
+    RecurrentCritic,
+    ResetGRU,
+    ValueHead,
+)
+
+T, B, F, H = 5, 3, 4, 8
+NVEC = (3, 2, 4)
+
+
+def _gram(w) -> np.ndarray:
+    w = np.asarray(w)
+    return w.T @ w
+
+
+# ------------------------------------------------------------------------------------------ init
+def test_orthogonal_init_gains_and_zero_bias():
+    mlp = MLP((H, H), input_norm=True)
+    mlp_params = mlp.init(jax.random.PRNGKey(0), jnp.zeros((1, H)))["params"]
+    assert set(mlp_params) == {"input_norm", "dense_0", "norm_0", "dense_1", "norm_1"}
+    for name in ("dense_0", "dense_1"):  # square (H, H): W^T W = 2 I for the ReLU gain
+        np.testing.assert_allclose(_gram(mlp_params[name]["kernel"]), 2.0 * np.eye(H), atol=1e-5)
+        assert np.all(np.asarray(mlp_params[name]["bias"]) == 0.0)
+
+    head = CategoricalHead(NVEC).init(jax.random.PRNGKey(1), jnp.zeros((1, H)))["params"]
+    kernel = np.asarray(head["Dense_0"]["kernel"])  # (8, 9), wider than tall: orthonormal rows
+    np.testing.assert_allclose(kernel @ kernel.T, 1e-4 * np.eye(H), atol=1e-9)
+
+    value = ValueHead().init(jax.random.PRNGKey(2), jnp.zeros((1, H)))["params"]
+    np.testing.assert_allclose(_gram(value["Dense_0"]["kernel"]), [[1.0]], atol=1e-5)
+
+    gru = ResetGRU(H).init(
+        jax.random.PRNGKey(3), jnp.zeros((B, H)), jnp.zeros((T, B, H)), jnp.zeros((T, B), bool)
+    )["params"]
+    cell = gru["cell"]["gru"]
+    for gate in ("hr", "hz", "hn", "ir", "iz", "in"):  # recurrent and input weights, gain 1
+        np.testing.assert_allclose(_gram(cell[gate]["kernel"]), np.eye(H), atol=1e-5)
+    assert "norm" in gru  # LayerNorm on the GRU output
+
+
+def test_unknown_activation_is_rejected_with_the_allowed_names():
+    with pytest.raises(ValueError, match="allowed: elu, gelu, relu, tanh"):
+        MLP((4,), activation="swish").init(jax.random.PRNGKey(0), jnp.zeros((1, 2)))
+
+
+# ------------------------------------------------------------------------------------------ GRU
+@pytest.fixture(scope="module")
+def gru_setup():
+    gru = ResetGRU(H)
+    kx, kc, kp = jax.random.split(jax.random.PRNGKey(4), 3)
+    xs = jax.random.normal(kx, (T, B, F))
+    carry = jax.random.normal(kc, (B, H))
+    resets = jnp.zeros((T, B), bool).at[2, 0].set(True).at[0, 2].set(True)
+    params = gru.init(kp, carry, xs, resets)
+    return gru, params, xs, carry, resets, jax.jit(gru.apply)
+
+
+def test_reset_at_t_makes_output_independent_of_the_past(gru_setup):
+    _, params, xs, carry, resets, apply = gru_setup
+    _, ys = apply(params, carry, xs, resets)
+    xs2 = xs.at[:2].add(3.0)  # change everything before t = 2 ...
+    carry2 = carry + 1.0  # ... including the initial carry
+    _, ys2 = apply(params, carry2, xs2, resets)
+    # Column 0 resets at t = 2: its outputs from t = 2 on are untouched; before, they moved.
+    np.testing.assert_array_equal(ys2[2:, 0], ys[2:, 0])
+    assert not np.allclose(ys2[:2, 0], ys[:2, 0])
+    # Column 2 resets at t = 0: the initial carry is ignored entirely, but the inputs still count.
+    _, ys3 = apply(params, carry2, xs, resets)
+    np.testing.assert_array_equal(ys3[:, 2], ys[:, 2])
+    # Column 1 never resets, so the past reaches every step.
+    assert not np.allclose(ys2[2:, 1], ys[2:, 1])
+    # The reset is applied *before* step t reads xs[t]: output at t = 2 equals a fresh start from zeros.
+    _, y_fresh = apply(params, jnp.zeros((B, H)), xs[2:3], jnp.zeros((1, B), bool))
+    np.testing.assert_allclose(ys[2, 0], y_fresh[0, 0], atol=1e-6)
+
+
+def test_scanned_equals_stepped(gru_setup):
+    gru, params, xs, carry, resets, apply = gru_setup
+    final, ys = apply(params, carry, xs, resets)
+    step = jax.jit(lambda p, c, x, r: gru.apply(p, c, x, r, method="step"))
+    c = carry
+    for t in range(T):
+        c, y = step(params, c, xs[t], resets[t])
+        np.testing.assert_allclose(y, ys[t], atol=1e-6)
+    np.testing.assert_allclose(c, final, atol=1e-6)
+    assert ResetGRU.initialize_carry(B, H).shape == (B, H)
+
+
+# ------------------------------------------------------------------------------------------ heads
+def _np_log_softmax(z):
+    z = z - z.max()
+    return z - np.log(np.exp(z).sum())
+
+
+def test_multidiscrete_log_prob_entropy_mode_against_numpy():
+    head = CategoricalHead(NVEC)
+    x = jax.random.normal(jax.random.PRNGKey(5), (B, H)) * 30.0  # large so logits are not ~uniform
+    params = head.init(jax.random.PRNGKey(6), x)
+    dist = head.apply(params, x)
+    assert dist.logits.shape == (B, len(NVEC), max(NVEC))
+    flat = np.asarray(x @ params["params"]["Dense_0"]["kernel"])  # bias is zero
+    actions = np.array([[0, 1, 3], [2, 0, 0], [1, 1, 2]])
+    splits = np.split(flat, np.cumsum(NVEC)[:-1], axis=-1)
+    for b in range(B):
+        logps = [_np_log_softmax(s[b]) for s in splits]
+        ref_lp = sum(lp[a] for lp, a in zip(logps, actions[b], strict=True))
+        ref_ent = sum(-(np.exp(lp) * lp).sum() for lp in logps)
+        np.testing.assert_allclose(dist.log_prob(jnp.asarray(actions))[b], ref_lp, rtol=1e-5)
+        np.testing.assert_allclose(dist.entropy()[b], ref_ent, rtol=1e-5)
+        np.testing.assert_array_equal(dist.mode()[b], [int(np.argmax(lp)) for lp in logps])
+
+
+def test_sampling_frequencies_and_no_padding():
+    logits = jnp.log(jnp.array([0.2, 0.5, 0.3, 0.0]) + 1e-30)  # a 3-way sub-action padded to 4
+    dist = MultiCategorical(logits=jnp.broadcast_to(logits, (4000, 1, 4)))
+    samples = np.asarray(dist.sample(jax.random.PRNGKey(7)))[:, 0]
+    assert samples.dtype == np.int32 and samples.max() <= 2
+    np.testing.assert_allclose(np.bincount(samples, minlength=3) / 4000, [0.2, 0.5, 0.3], atol=0.03)
+
+
+def test_invalid_action_mask():
+    head = CategoricalHead(NVEC)
+    x = jax.random.normal(jax.random.PRNGKey(8), (B, H))
+    params = head.init(jax.random.PRNGKey(9), x)
+    mask = np.ones((B, sum(NVEC)), bool)
+    mask[:, 1] = False  # sub-action 0, choice 1
+    mask[0, 5:8] = False  # row 0, sub-action 2: only choice 3 left
+    apply = jax.jit(head.apply)
+    dist = apply(params, x, jnp.asarray(mask))
+    probs = np.exp(np.asarray(dist.log_probs))
+    assert np.all(probs[:, 0, 1] == 0.0) and np.all(probs[0, 2, :3] == 0.0)
+    np.testing.assert_allclose(probs[0, 2, 3], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(probs.sum(-1), 1.0, rtol=1e-6)  # padding holds no mass
+    # The valid choices keep their relative odds.
+    unmasked = apply(params, x)
+    p_ref = np.exp(np.asarray(unmasked.log_probs))[:, 0, [0, 2]]
+    np.testing.assert_allclose(probs[:, 0, [0, 2]], p_ref / p_ref.sum(-1, keepdims=True), rtol=1e-5)
+    samples = np.asarray(dist.sample(jax.random.PRNGKey(10)))
+    assert np.all(samples[:, 0] != 1) and samples[0, 2] == 3
+    assert np.all(np.asarray(dist.mode())[:, 0] != 1)
+    # Entropy and its gradient stay finite with masked logits.
+    grad = jax.grad(lambda p: apply(p, x, jnp.asarray(mask)).entropy().sum())(params)
+    assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grad))
+    assert np.all(np.isfinite(np.asarray(dist.entropy())))
+
+
+# ------------------------------------------------------------------------------------------ models
+def test_actors_and_critics_shapes_and_separate_parameters():
+    obs = jnp.ones((T, B, F))
+    resets = jnp.zeros((T, B), bool)
+    mask = jnp.ones((T, B, sum(NVEC)), bool)
+    key = jax.random.PRNGKey(11)
+    for actor in (RecurrentActor(NVEC, hidden=H), FeedForwardActor(NVEC, hidden=H)):
+        carry = actor.initialize_carry(B)
+        params = actor.init(key, carry, obs, resets, mask)
+        new_carry, dist = actor.apply(params, carry, obs, resets, mask)
+        assert new_carry.shape == carry.shape and dist.logits.shape == (T, B, 3, 4)
+        assert dist.log_prob(jnp.zeros((T, B, 3), jnp.int32)).shape == (T, B)
+        _, d1 = actor.apply(params, carry, obs[0], resets[0], method="step")
+        np.testing.assert_allclose(d1.logits, dist.logits[0], atol=1e-6)
+        assert "head" in params["params"]
+    assert RecurrentActor(NVEC, hidden=H).initialize_carry(B).shape == (B, H)
+    assert FeedForwardActor(NVEC).initialize_carry(B).shape == (B, 0)
+    for critic in (RecurrentCritic(hidden=H), FeedForwardCritic(hidden=H)):
+        carry = critic.initialize_carry(B)
+        params = critic.init(key, carry, obs, resets)
+        new_carry, values = critic.apply(params, carry, obs, resets)
+        assert new_carry.shape == carry.shape and values.shape == (T, B)
+        # The critic has a value head and no policy head (JaxMARL's critic once applied the actor).
+        head = params["params"]["head"]["Dense_0"]["kernel"]
+        assert head.shape == (H, 1)
+
+
+def test_recurrent_actor_under_jit_and_vmap_over_parameter_sets():
+    actor = RecurrentActor(NVEC, hidden=H)
+    carry = actor.initialize_carry(B)
+    obs = jax.random.normal(jax.random.PRNGKey(12), (T, B, F))
+    resets = jnp.zeros((T, B), bool).at[3].set(True)
+    keys = jax.random.split(jax.random.PRNGKey(13), 2)
+    population = jax.jit(jax.vmap(lambda k: actor.init(k, carry, obs, resets)))(keys)
+
+    def log_probs(params, obs):
+        _, dist = actor.apply(params, carry, obs, resets)
+        return dist.log_prob(dist.mode())  # (T, B)
+
+    batched = jax.jit(jax.vmap(log_probs, in_axes=(0, None)))(population, obs)
+    assert batched.shape == (2, T, B)
+    for i in range(2):
+        member = jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], population)
+        np.testing.assert_allclose(batched[i], log_probs(member, obs), atol=1e-5)
+    assert not np.allclose(batched[0], batched[1])
