@@ -192,8 +192,16 @@ def raycast_agents(
 def add_noise(key: Array, x: Array, std: Array | float) -> Array:
     """``x`` plus independent Gaussian noise of standard deviation ``std`` (broadcastable, traced).
 
-    ``std == 0`` returns ``x`` exactly, so a noise-free sweep point needs no separate code path.
+    ``std == 0`` returns ``x`` exactly, so a noise-free sweep point needs no separate code path. For a
+    scalar ``std`` the draw is skipped by a ``lax.cond`` when it is 0: drawing normals is ~10% of a
+    foraging step on CPU. (Under a ``vmap`` over params the condition is batched and both sides run.)
     """
     x = jnp.asarray(x, jnp.float32)
-    noise = jax.random.normal(key, x.shape, jnp.float32)
-    return x + jnp.asarray(std, jnp.float32) * noise
+    std = jnp.asarray(std, jnp.float32)
+
+    def noisy() -> Array:
+        return x + std * jax.random.normal(key, x.shape, jnp.float32)
+
+    if std.ndim == 0:
+        return jax.lax.cond(std > 0, noisy, lambda: x)
+    return noisy()

@@ -472,7 +472,7 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         collided = touching & ~state.in_contact
 
         # Odometry: the agent integrates what it commanded, with a relative error; exact at the nest.
-        odo_err = 1.0 + params.odometry_noise * jax.random.normal(k_odo, (n,))
+        odo_err = add_noise(k_odo, jnp.ones((n,), jnp.float32), params.odometry_noise)
         odo_pos, _ = kinematics.unicycle_step(state.odo_pos, state.heading, v * odo_err, w, 1.0)
         at_nest_true = jnp.sum((pos - state.nest) ** 2, -1) <= params.nest_radius**2
         odo_pos = jnp.where(at_nest_true[:, None], pos, odo_pos)
