@@ -188,3 +188,11 @@ def test_rule_based_swarm_beats_random() -> None:
         out = make_evaluate(env, make_policy(name, env), 8)(jax.random.key(0))
         got[name] = np.asarray(out["food_delivered"])
     assert got["rules"].mean() > got["random"].mean() + 3.0, got
+
+
+def test_evaluate_horizon_shorter_than_episode_reports_progress() -> None:
+    env = stigmax.make("foraging-v0", num_agents=4, max_steps=40)
+    out = make_evaluate(env, make_policy("random", env), 2, horizon=10)(jax.random.key(0))
+    assert np.all(np.asarray(out["length"]) == 10.0)
+    assert np.all(np.asarray(out["coverage"]) > 0.0)  # metrics of the unfinished episode, not zeros
+    assert np.all(np.asarray(out["alive_agents"]) == 4.0)

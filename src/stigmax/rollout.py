@@ -33,7 +33,8 @@ def make_evaluate(
     """Builds ``run(key, params=None) -> metrics`` that plays ``num_episodes`` episodes to their end.
 
     Every environment runs until its first episode ends, for at most ``horizon`` steps (default: the
-    env's ``max_steps``), and the metrics of that episode are kept. ``params`` is a traced argument,
+    env's ``max_steps``), and the metrics of that episode are kept (of the episode so far, where the
+    horizon cut it short). ``params`` is a traced argument,
     so conditions that differ only in parameter values (pheromone on/off, noise levels) share one
     compile. Returns arrays of shape ``(num_episodes,)``: every entry of ``info["metrics"]``, plus
     ``return`` (sum of rewards over agents and steps) and ``length``.
@@ -46,7 +47,7 @@ def make_evaluate(
         carry = jax.vmap(lambda _: policy.init_carry(env.num_agents))(jnp.arange(num_episodes))
 
         def body(loop: tuple, key_t: Array) -> tuple[tuple, None]:
-            obs, states, carry, finished, record, ret, length = loop
+            obs, states, carry, finished, record, latest, ret, length = loop
             k_act, k_env = jax.random.split(key_t)
             actions, carry = jax.vmap(policy.act)(jax.random.split(k_act, num_episodes), obs, carry)
             obs, states, reward, _, _, info = env.step_batch(
@@ -57,10 +58,13 @@ def make_evaluate(
             record = jax.tree_util.tree_map(
                 lambda r, m: jnp.where(first, m, r), record, info["metrics"]
             )
+            latest = jax.tree_util.tree_map(
+                lambda r, m: jnp.where(finished, r, m), latest, info["metrics"]
+            )
             ret = ret + jnp.where(finished, 0.0, jnp.sum(reward, axis=1))
             length = length + (~finished).astype(jnp.int32)
             carry = jax.vmap(policy.reset_carry)(carry, done)
-            return (obs, states, carry, finished | done, record, ret, length), None
+            return (obs, states, carry, finished | done, record, latest, ret, length), None
 
         metric_shapes = jax.eval_shape(
             lambda: env.step_batch(
@@ -77,12 +81,15 @@ def make_evaluate(
             carry,
             jnp.zeros(num_episodes, bool),
             record,
+            record,
             jnp.zeros(num_episodes, jnp.float32),
             jnp.zeros(num_episodes, jnp.int32),
         )
-        (_, _, _, _, record, ret, length), _ = jax.lax.scan(
+        (_, _, _, finished, record, latest, ret, length), _ = jax.lax.scan(
             body, init, jax.random.split(k_run, horizon)
         )
+        # Episodes the horizon cut short report their metrics so far.
+        record = jax.tree_util.tree_map(lambda r, m: jnp.where(finished, r, m), record, latest)
         return {**record, "return": ret, "length": length.astype(jnp.float32)}
 
     jitted = jax.jit(run)
