@@ -69,3 +69,9 @@ def test_bench_sim_tiny(tmp_path: Path) -> None:
     result = json.loads(out.read_text())["results"][0]
     assert result["num_agents"] == 4 and result["num_envs"] == 2
     assert result["agent_steps_per_s"] > 0 and result["peak_rss_mib"] > 0
+
+
+def test_view_runs_headless(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    monkeypatch.setenv("SDL_AUDIODRIVER", "dummy")
+    assert main(["view", "foraging-v0", "--steps", "3", "--fps", "0", *TINY]) == 0

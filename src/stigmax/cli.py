@@ -11,6 +11,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +62,13 @@ def record_video(
 
     states = rollout_states(env, policy, jax.random.key(seed), steps, params)
     frames = (render_frame(env.render_scene(s, params)) for s in states)
-    return write_video(frames, path, fps=fps)
+    with warnings.catch_warnings():
+        # imageio-ffmpeg starts ffmpeg with fork+exec; JAX warns about any fork, but nothing runs
+        # between the fork and the exec, so the deadlock it warns of cannot happen here.
+        warnings.filterwarnings(
+            "ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning
+        )
+        return write_video(frames, path, fps=fps)
 
 
 def evaluate_policies(
