@@ -196,3 +196,24 @@ def test_evaluate_horizon_shorter_than_episode_reports_progress() -> None:
     assert np.all(np.asarray(out["length"]) == 10.0)
     assert np.all(np.asarray(out["coverage"]) > 0.0)  # metrics of the unfinished episode, not zeros
     assert np.all(np.asarray(out["alive_agents"]) == 4.0)
+
+
+def test_obstacle_sizes_follow_params() -> None:
+    env = stigmax.make(
+        "foraging-v0",
+        num_agents=4,
+        circle_min_radius=0.3,
+        circle_max_radius=0.4,
+        rect_min_length=2.0,
+        rect_max_length=2.0,
+        rect_min_width=0.5,
+        rect_max_width=0.5,
+    )
+    _, state = env.reset(jax.random.key(3))
+    r = np.asarray(state.obstacles.circles[:, 2])
+    assert np.all((r >= 0.3) & (r <= 0.4))
+    rects = np.asarray(state.obstacles.rects)
+    sides = np.sort(np.stack([rects[:, 2] - rects[:, 0], rects[:, 3] - rects[:, 1]], 1), axis=1)
+    assert np.allclose(sides, [0.5, 2.0], atol=1e-5)
+    with pytest.raises(ValueError, match="circle_min_radius"):
+        stigmax.make("foraging-v0", circle_min_radius=2.0, circle_max_radius=1.0)

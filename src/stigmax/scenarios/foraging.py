@@ -171,6 +171,16 @@ class ForagingParams:
     nest_radius: float = param(1.5, lo=0.1, hi=50.0, doc="Nest radius, m.")
     num_circle_obstacles: int = param(3, lo=0, hi=64, doc="Active circular obstacles.")
     num_rect_obstacles: int = param(1, lo=0, hi=64, doc="Active rectangular obstacles.")
+    circle_min_radius: float = param(0.5, lo=0.01, hi=50.0, doc="Smallest circle radius, m.")
+    circle_max_radius: float = param(1.5, lo=0.01, hi=50.0, doc="Largest circle radius, m.")
+    rect_min_length: float = param(1.0, lo=0.01, hi=100.0, doc="Shortest long side, m.")
+    rect_max_length: float = param(3.0, lo=0.01, hi=100.0, doc="Longest long side, m.")
+    rect_min_width: float = param(0.4, lo=0.01, hi=100.0, doc="Shortest short side, m.")
+    rect_max_width: float = param(1.0, lo=0.01, hi=100.0, doc="Longest short side, m.")
+    obstacle_gap: float = param(0.6, lo=0.0, hi=50.0, doc="Free space between obstacles, m.")
+    nest_clearance: float = param(
+        2.5, lo=0.0, hi=100.0, doc="Obstacle-free ring around the nest, m."
+    )
     speed: float = param(0.25, lo=0.0, hi=10.0, doc="Forward speed, m/step.")
     turn_rate: float = param(0.35, lo=0.0, hi=3.15, doc="Veer turn, rad/step.")
     sharp_turn: float = param(1.0, lo=0.0, hi=3.15, doc="In-place turn, rad/step.")
@@ -269,6 +279,16 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
                 "max_rect_obstacles",
             ),
         ]
+        for lo_name, hi_name in (
+            ("circle_min_radius", "circle_max_radius"),
+            ("rect_min_length", "rect_max_length"),
+            ("rect_min_width", "rect_max_width"),
+        ):
+            lo_v, hi_v = getattr(params, lo_name), getattr(params, hi_name)
+            if isinstance(lo_v, float) and isinstance(hi_v, float) and lo_v > hi_v:
+                raise ValueError(
+                    f"{self.env_id}: '{lo_name}' = {lo_v} must not exceed '{hi_name}' = {hi_v}"
+                )
         for name, value, limit, limit_name in checks:
             if isinstance(value, int) and value > limit:
                 raise ValueError(
@@ -320,58 +340,56 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
         # Obstacles avoid the nest (with room to leave it) and the food clusters.
         keep = jnp.concatenate(
             [
-                jnp.array([[nest[0], nest[1], params.nest_radius + 2.5]], jnp.float32),
+                jnp.array(
+                    [[nest[0], nest[1], params.nest_radius + params.nest_clearance]], jnp.float32
+                ),
                 jnp.concatenate([sources, jnp.full((c.num_food_sources, 1), margin)], axis=1),
             ]
         )
         obstacles = no_obstacles
-        if c.max_circle_obstacles:
-            radii = jax.random.uniform(k_circ, (c.max_circle_obstacles,), minval=0.5, maxval=1.5)
+
+        def place(key: Array, count: int, clearance: Array, placed: arena.Obstacles) -> Array:
+            # Centres clear of the walls, the keep-out discs and what is placed, by the gap.
             centres, _ = arena.spawn_discs(
-                jax.random.fold_in(k_circ, 1),
-                c.max_circle_obstacles,
-                1.5,
+                key,
+                count,
+                clearance,
                 bounds,
-                obstacles,
+                placed,
                 size,
                 size,
-                gap=0.6,
+                gap=params.obstacle_gap,
                 keep_out=keep,
             )
+            return centres
+
+        if c.max_circle_obstacles:
+            m = c.max_circle_obstacles
+            radii = jax.random.uniform(
+                k_circ, (m,), minval=params.circle_min_radius, maxval=params.circle_max_radius
+            )
+            centres = place(jax.random.fold_in(k_circ, 1), m, params.circle_max_radius, obstacles)
             obstacles = obstacles.replace(
                 circles=jnp.concatenate([centres, radii[:, None]], axis=1),
-                circle_active=jnp.arange(c.max_circle_obstacles) < params.num_circle_obstacles,
+                circle_active=jnp.arange(m) < params.num_circle_obstacles,
             )
         if c.max_rect_obstacles:
             m = c.max_rect_obstacles
-            long_side = jax.random.uniform(k_rect, (m,), minval=1.0, maxval=3.0)
-            short_side = jax.random.uniform(
-                jax.random.fold_in(k_rect, 1), (m,), minval=0.4, maxval=1.0
+            k_long, k_short, k_flip, k_place = jax.random.split(k_rect, 4)
+            long_side = jax.random.uniform(
+                k_long, (m,), minval=params.rect_min_length, maxval=params.rect_max_length
             )
-            flip = jax.random.bernoulli(jax.random.fold_in(k_rect, 2), 0.5, (m,))
+            short_side = jax.random.uniform(
+                k_short, (m,), minval=params.rect_min_width, maxval=params.rect_max_width
+            )
+            flip = jax.random.bernoulli(k_flip, 0.5, (m,))
             wx = jnp.where(flip, long_side, short_side)
             wy = jnp.where(flip, short_side, long_side)
-            centres, _ = arena.spawn_discs(
-                jax.random.fold_in(k_rect, 3),
-                m,
-                1.6,
-                bounds,
-                obstacles,
-                size,
-                size,
-                gap=0.6,
-                keep_out=keep,
-            )
+            half_diagonal = jnp.sqrt(params.rect_max_length**2 + params.rect_max_width**2) / 2
+            centres = place(k_place, m, half_diagonal, obstacles)
+            lo, hi = centres - jnp.stack([wx, wy], 1) / 2, centres + jnp.stack([wx, wy], 1) / 2
             obstacles = obstacles.replace(
-                rects=jnp.stack(
-                    [
-                        centres[:, 0] - wx / 2,
-                        centres[:, 1] - wy / 2,
-                        centres[:, 0] + wx / 2,
-                        centres[:, 1] + wy / 2,
-                    ],
-                    axis=1,
-                ),
+                rects=jnp.concatenate([lo, hi], axis=1),
                 rect_active=jnp.arange(m) < params.num_rect_obstacles,
             )
 
