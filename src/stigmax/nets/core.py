@@ -273,85 +273,95 @@ def _no_carry(batch: int) -> Array:
     return jnp.zeros((batch, 0), jnp.float32)
 
 
-class RecurrentActor(nn.Module):
-    """MLP → :class:`ResetGRU` → :class:`CategoricalHead`; one network shared by all agents.
+def initial_carry(batch: int, hidden: int, recurrent: bool) -> Array:
+    """The carry a :class:`Trunk` starts from: zeros ``(batch, hidden)``, or ``(batch, 0)``."""
+    return ResetGRU.initialize_carry(batch, hidden) if recurrent else _no_carry(batch)
+
+
+class Trunk(nn.Module):
+    """MLP, then a :class:`ResetGRU` when ``recurrent``: the body every actor and critic shares.
+
+    Feed-forward trunks keep the recurrent call convention with an empty ``(B, 0)`` carry, so the
+    trainer stores, chunks and resets hidden states the same way for both.
+
+    Attributes:
+        hidden: width of the MLP blocks and of the GRU state.
+        mlp_layers: number of MLP blocks before the GRU (the reference's ``fc1`` plus ``layer_N = 1``).
+        activation: MLP activation name.
+        recurrent: whether a GRU follows the MLP.
+    """
+
+    hidden: int = 64
+    mlp_layers: int = 2
+    activation: str = "relu"
+    recurrent: bool = True
+
+    def setup(self) -> None:
+        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
+        if self.recurrent:
+            self.rnn = ResetGRU(self.hidden)
+
+    def __call__(self, carry: Array, xs: Array, resets: Array) -> tuple[Array, Array]:
+        """``carry (B, H), xs (T, B, F), resets (T, B) -> (carry, features (T, B, H))``."""
+        h = self.torso(xs)
+        if not self.recurrent:
+            return carry, h
+        return self.rnn(carry, h, resets)
+
+    def step(self, carry: Array, x: Array, reset: Array) -> tuple[Array, Array]:
+        """``carry (B, H), x (B, F), reset (B,) -> (carry, features (B, H))``."""
+        h = self.torso(x)
+        if not self.recurrent:
+            return carry, h
+        return self.rnn.step(carry, h, reset)
+
+    def initialize_carry(self, batch: int) -> Array:
+        """Zero carry ``(batch, hidden)``, or the empty ``(batch, 0)`` when feed-forward."""
+        return initial_carry(batch, self.hidden, self.recurrent)
+
+
+class Actor(nn.Module):
+    """:class:`Trunk` → :class:`CategoricalHead`; one network shared by all agents.
 
     Attributes:
         num_actions: ``nvec`` of the (Multi)Discrete action space.
         hidden: width of the MLP blocks and of the GRU state.
-        mlp_layers: number of MLP blocks before the GRU (the reference's ``fc1`` plus ``layer_N = 1``).
+        mlp_layers: number of MLP blocks before the GRU.
         activation: MLP activation name.
+        recurrent: MLP → GRU → head when True, MLP → head when False.
     """
 
     num_actions: Sequence[int]
     hidden: int = 64
     mlp_layers: int = 2
     activation: str = "relu"
+    recurrent: bool = True
 
     def setup(self) -> None:
-        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
-        self.rnn = ResetGRU(self.hidden)
+        self.trunk = Trunk(self.hidden, self.mlp_layers, self.activation, self.recurrent)
         self.head = CategoricalHead(self.num_actions)
 
     def __call__(
         self, carry: Array, obs: Array, resets: Array, action_mask: Array | None = None
     ) -> tuple[Array, MultiCategorical]:
         """``carry (B, H), obs (T, B, F), resets (T, B)[, mask (T, B, sum(n))] -> (carry, dist (T, B))``."""
-        carry, h = self.rnn(carry, self.torso(obs), resets)  # (B, H), (T, B, H)
+        carry, h = self.trunk(carry, obs, resets)
         return carry, self.head(h, action_mask)
 
     def step(
         self, carry: Array, obs: Array, reset: Array, action_mask: Array | None = None
     ) -> tuple[Array, MultiCategorical]:
         """``carry (B, H), obs (B, F), reset (B,)[, mask (B, sum(n))] -> (carry, dist (B,))``."""
-        carry, h = self.rnn.step(carry, self.torso(obs), reset)
+        carry, h = self.trunk.step(carry, obs, reset)
         return carry, self.head(h, action_mask)
 
     def initialize_carry(self, batch: int) -> Array:
-        """Zero carry ``(batch, hidden)``."""
-        return ResetGRU.initialize_carry(batch, self.hidden)
+        """The trunk's initial carry for ``batch`` rows."""
+        return initial_carry(batch, self.hidden, self.recurrent)
 
 
-class FeedForwardActor(nn.Module):
-    """MLP → :class:`CategoricalHead`, with the recurrent call convention (a ``(B, 0)`` carry).
-
-    Attributes:
-        num_actions: ``nvec`` of the (Multi)Discrete action space.
-        hidden: width of the MLP blocks.
-        mlp_layers: number of MLP blocks.
-        activation: MLP activation name.
-    """
-
-    num_actions: Sequence[int]
-    hidden: int = 64
-    mlp_layers: int = 2
-    activation: str = "relu"
-
-    def setup(self) -> None:
-        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
-        self.head = CategoricalHead(self.num_actions)
-
-    def __call__(
-        self, carry: Array, obs: Array, resets: Array, action_mask: Array | None = None
-    ) -> tuple[Array, MultiCategorical]:
-        """Same as :meth:`RecurrentActor.__call__`; ``carry`` is returned untouched, ``resets`` unused."""
-        del resets
-        return carry, self.head(self.torso(obs), action_mask)
-
-    def step(
-        self, carry: Array, obs: Array, reset: Array, action_mask: Array | None = None
-    ) -> tuple[Array, MultiCategorical]:
-        """Same as :meth:`RecurrentActor.step`."""
-        del reset
-        return carry, self.head(self.torso(obs), action_mask)
-
-    def initialize_carry(self, batch: int) -> Array:
-        """Empty carry ``(batch, 0)``."""
-        return _no_carry(batch)
-
-
-class RecurrentCritic(nn.Module):
-    """MLP → :class:`ResetGRU` → :class:`ValueHead`, on (agent-specific) global state.
+class Critic(nn.Module):
+    """:class:`Trunk` → :class:`ValueHead`, on (agent-specific) global state.
 
     A separate network from the actor, on purpose: JaxMARL's MAPPO critic once applied the actor.
 
@@ -359,59 +369,52 @@ class RecurrentCritic(nn.Module):
         hidden: width of the MLP blocks and of the GRU state.
         mlp_layers: number of MLP blocks before the GRU.
         activation: MLP activation name.
+        recurrent: MLP → GRU → value when True, MLP → value when False.
     """
 
     hidden: int = 64
     mlp_layers: int = 2
     activation: str = "relu"
+    recurrent: bool = True
 
     def setup(self) -> None:
-        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
-        self.rnn = ResetGRU(self.hidden)
+        self.trunk = Trunk(self.hidden, self.mlp_layers, self.activation, self.recurrent)
         self.head = ValueHead()
 
     def __call__(self, carry: Array, state: Array, resets: Array) -> tuple[Array, Array]:
         """``carry (B, H), state (T, B, F), resets (T, B) -> (carry (B, H), values (T, B))``."""
-        carry, h = self.rnn(carry, self.torso(state), resets)
+        carry, h = self.trunk(carry, state, resets)
         return carry, self.head(h)
 
     def step(self, carry: Array, state: Array, reset: Array) -> tuple[Array, Array]:
         """``carry (B, H), state (B, F), reset (B,) -> (carry (B, H), values (B,))``."""
-        carry, h = self.rnn.step(carry, self.torso(state), reset)
+        carry, h = self.trunk.step(carry, state, reset)
         return carry, self.head(h)
 
     def initialize_carry(self, batch: int) -> Array:
-        """Zero carry ``(batch, hidden)``."""
-        return ResetGRU.initialize_carry(batch, self.hidden)
+        """The trunk's initial carry for ``batch`` rows."""
+        return initial_carry(batch, self.hidden, self.recurrent)
 
 
-class FeedForwardCritic(nn.Module):
-    """MLP → :class:`ValueHead`, with the recurrent call convention (a ``(B, 0)`` carry).
+class RecurrentActor(Actor):
+    """MLP → :class:`ResetGRU` → :class:`CategoricalHead` (an :class:`Actor` with ``recurrent=True``)."""
 
-    Attributes:
-        hidden: width of the MLP blocks.
-        mlp_layers: number of MLP blocks.
-        activation: MLP activation name.
-    """
+    recurrent: bool = True
 
-    hidden: int = 64
-    mlp_layers: int = 2
-    activation: str = "relu"
 
-    def setup(self) -> None:
-        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
-        self.head = ValueHead()
+class FeedForwardActor(Actor):
+    """MLP → :class:`CategoricalHead` with a ``(B, 0)`` carry (an :class:`Actor`, ``recurrent=False``)."""
 
-    def __call__(self, carry: Array, state: Array, resets: Array) -> tuple[Array, Array]:
-        """Same as :meth:`RecurrentCritic.__call__`; ``carry`` is returned untouched."""
-        del resets
-        return carry, self.head(self.torso(state))
+    recurrent: bool = False
 
-    def step(self, carry: Array, state: Array, reset: Array) -> tuple[Array, Array]:
-        """Same as :meth:`RecurrentCritic.step`."""
-        del reset
-        return carry, self.head(self.torso(state))
 
-    def initialize_carry(self, batch: int) -> Array:
-        """Empty carry ``(batch, 0)``."""
-        return _no_carry(batch)
+class RecurrentCritic(Critic):
+    """MLP → :class:`ResetGRU` → :class:`ValueHead` (a :class:`Critic` with ``recurrent=True``)."""
+
+    recurrent: bool = True
+
+
+class FeedForwardCritic(Critic):
+    """MLP → :class:`ValueHead` with a ``(B, 0)`` carry (a :class:`Critic`, ``recurrent=False``)."""
+
+    recurrent: bool = False
