@@ -75,3 +75,8 @@ def test_view_runs_headless(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     monkeypatch.setenv("SDL_AUDIODRIVER", "dummy")
     assert main(["view", "foraging-v0", "--steps", "3", "--fps", "0", *TINY]) == 0
+
+
+def test_bench_rejects_malformed_grid(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "sim", "--grid", "32by64"]) == 2
+    assert "AGENTSxENVS" in capsys.readouterr().err

@@ -203,6 +203,33 @@ def markdown_table(results: list[SimResult]) -> str:
     return "\n".join(lines)
 
 
+QUICK_GRID: tuple[tuple[int, int], ...] = ((8, 1), (32, 64))
+
+
+def parse_grid(text: str) -> tuple[tuple[int, int], ...]:
+    """``"8x1,32x64"`` -> ``((8, 1), (32, 64))``; raises ``ValueError`` naming a bad entry."""
+    out = []
+    for item in text.split(","):
+        parts = item.strip().split("x")
+        if len(parts) != 2 or not all(x.isdigit() and int(x) > 0 for x in parts):
+            raise ValueError(f"grid entry {item!r} must look like AGENTSxENVS, e.g. 32x64")
+        out.append((int(parts[0]), int(parts[1])))
+    return tuple(out)
+
+
+def report(
+    env_id: str, grid: tuple[tuple[int, int], ...], repeats: int, out: Path
+) -> list[SimResult]:
+    """Runs the grid, printing machine facts, one row per configuration and the Markdown table."""
+    print(machine_info())
+    print(HEADER)
+    results = run_grid(env_id, grid, repeats=repeats, out=out)
+    print()
+    print(markdown_table(results))
+    print(f"results: {out}")
+    return results
+
+
 if __name__ == "__main__":  # subprocess entry used by run_grid
     env_id, agents, envs, overrides, repeats = sys.argv[1:6]
     result = measure_one(env_id, int(agents), int(envs), json.loads(overrides), int(repeats))

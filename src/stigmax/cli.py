@@ -183,14 +183,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what != "sim":
         raise SystemExit(f"unknown benchmark {args.what!r}; available: sim")
     if args.grid:
-        grid = tuple(tuple(int(x) for x in g.split("x")) for g in args.grid.split(","))
+        grid = bench.parse_grid(args.grid)
     else:
-        grid = ((8, 1), (32, 64)) if args.quick else bench.DEFAULT_GRID
-    print(bench.machine_info())
-    print(bench.HEADER)
-    results = bench.run_grid(args.env_id, grid, repeats=args.repeats, out=Path(args.out))
-    print(bench.markdown_table(results))
-    print(f"results: {args.out}")
+        grid = bench.QUICK_GRID if args.quick else bench.DEFAULT_GRID
+    bench.report(args.env_id, grid, args.repeats, Path(args.out))
     return 0
 
 
@@ -245,6 +241,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_rollout_args(p: argparse.ArgumentParser, *, env_id: bool = True) -> None:
+    """Arguments every rollout command shares: scenario, policy, seed and env overrides."""
+    if env_id:
+        p.add_argument("env_id")
+        p.add_argument("--policy", default="rules")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="env override (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stigmax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -253,11 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_list)
 
     p = sub.add_parser("run", help="roll out a policy, write metrics and optionally a video")
-    p.add_argument("env_id")
-    p.add_argument("--policy", default="rules")
+    _add_rollout_args(p)
     p.add_argument("--episodes", type=int, default=16)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="env override (repeatable)")
     p.add_argument("--out", default="runs/run")
     p.add_argument("--video", help="write a video of one episode (.mp4 or .gif)")
     p.add_argument("--video-steps", type=int, default=0, help="frames (default: one episode)")
@@ -265,12 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("view", help="watch a policy live in a window")
-    p.add_argument("env_id")
-    p.add_argument("--policy", default="rules")
+    _add_rollout_args(p)
     p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fps", type=float, default=30.0)
-    p.add_argument("--set", action="append", metavar="KEY=VALUE")
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("bench", help="benchmarks: sim")
@@ -285,8 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job on defaults")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--episodes", type=int, default=32)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="env override (repeatable)")
+    _add_rollout_args(p, env_id=False)
     p.set_defaults(func=cmd_demo)
     return parser
 
