@@ -243,6 +243,8 @@ def test_step_shapes_dtypes_and_info(env_id):
         # No episode ended: the final observation is the observation.
         assert not bool(info["episode_done"])
         assert np.array_equal(np.asarray(info["final_observation"]), np.asarray(obs))
+        # ... and the final global state is the global state of the state returned.
+        np.testing.assert_array_equal(np.asarray(info["final_global_state"]), np.asarray(gs))
         assert time_of(state) == t
 
 

@@ -1,4 +1,4 @@
-"""The ``stigmax`` command: list, run, view, bench and demo.
+"""The ``stigmax`` command: list, run, view, train, bench and demo.
 
 Every command is a thin shell over library functions (``stigmax.make``, ``make_policy``,
 ``rollout.evaluate``, ``render``), so what the CLI does a script can do too.
@@ -177,6 +177,19 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from stigmax.train import train
+
+    overrides = parse_overrides(args.set)
+    if args.resume is None and args.config is None:
+        raise SystemExit("stigmax train: give a CONFIG file or --resume RUN")
+    run_dir = train(
+        args.config, overrides, out=args.out, resume=args.resume, max_updates=args.max_updates
+    )
+    print(f"run: {run_dir}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from stigmax import bench
 
@@ -272,6 +285,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0)
     p.set_defaults(func=cmd_view)
 
+    p = sub.add_parser("train", help="train a swarm policy (recurrent MAPPO) from a YAML config")
+    p.add_argument("config", nargs="?", help="train config, e.g. configs/train/foraging.yaml")
+    p.add_argument(
+        "--set", action="append", metavar="SECTION.KEY=VALUE", help="override (repeatable)"
+    )
+    p.add_argument("--out", help="run directory (default runs/<env>-<time>)")
+    p.add_argument("--resume", metavar="RUN", help="continue RUN from its latest checkpoint")
+    p.add_argument("--max-updates", type=int, help="stop after this many updates (resumable)")
+    p.set_defaults(func=cmd_train)
+
     p = sub.add_parser("bench", help="benchmarks: sim")
     p.add_argument("what", choices=["sim"])
     p.add_argument("--env-id", default="foraging-v0")
@@ -299,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:  # configuration errors: one clear line, no traceback
         print(f"stigmax: error: {err}", file=sys.stderr)
         return 2
+    except FloatingPointError as err:  # the NaN guard of `stigmax train`
+        print(f"stigmax: training stopped: {err}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ Conventions (agents always on the leading axis):
 ``terminated``  ``(num_agents,)`` bool — the agent's episode ended for a task reason or it was lost
 ``truncated``   ``(num_agents,)`` bool — the time limit cut the episode
 ``info``        dict of arrays; always holds ``episode_done`` (scalar bool), ``final_observation``
-                (the observation *before* any auto-reset, for bootstrapping truncated episodes) and
+                (the observation *before* any auto-reset, for bootstrapping truncated episodes),
+                ``final_global_state`` (the critic's :meth:`global_state` before any auto-reset) and
                 ``metrics`` (the scenario's episode metrics up to and including this step: read them
                 where ``episode_done`` is true to get finished episodes)
 
@@ -161,7 +162,15 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
         reward = jnp.where(was_alive, reward, 0.0).astype(jnp.float32)
         terminated = terminated | ~alive
         done = jnp.all(terminated | truncated)
-        info = {**info, "final_observation": obs, "episode_done": done}
+        # The critic's input before any auto-reset, to bootstrap time-limit truncations; XLA drops it
+        # from programs that never read it (evaluation, plain rollouts).
+        final_gs = self.global_state(new_state, params)
+        info = {
+            **info,
+            "final_observation": obs,
+            "final_global_state": final_gs,
+            "episode_done": done,
+        }
         return obs, new_state, reward, terminated, truncated, info
 
     def reset(self, key: Array, params: ParamsT | None = None) -> tuple[Array, StateT]:

@@ -140,13 +140,18 @@ class ResetGRU(nn.Module):
 
     Attributes:
         hidden: size ``H`` of the hidden state.
+        layer_norm: LayerNorm on the outputs.
+        unroll: time steps unrolled per loop iteration of the scan; unrolling the (short) training
+            chunks lets XLA fuse across steps (about 12% faster backward on CPU at 10-step chunks).
     """
 
     hidden: int
+    layer_norm: bool = True
+    unroll: int = 16
 
     def setup(self) -> None:
         self.cell = _ResetGRUCell(self.hidden)
-        self.norm = nn.LayerNorm()
+        self.norm = nn.LayerNorm() if self.layer_norm else (lambda h: h)
 
     def __call__(self, carry: Array, xs: Array, resets: Array) -> tuple[Array, Array]:
         """Runs the cell over a sequence.
@@ -165,7 +170,9 @@ class ResetGRU(nn.Module):
             return cell(c, inp)
 
         # Lifted scan over the shared submodule: one set of parameters for every step and for `step`.
-        scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False})
+        scan = nn.scan(
+            body, variable_broadcast="params", split_rngs={"params": False}, unroll=self.unroll
+        )
         carry, hs = scan(self.cell, carry, (xs, resets))  # (B, H), (T, B, H)
         return carry, self.norm(hs)
 
@@ -289,17 +296,26 @@ class Trunk(nn.Module):
         mlp_layers: number of MLP blocks before the GRU (the reference's ``fc1`` plus ``layer_N = 1``).
         activation: MLP activation name.
         recurrent: whether a GRU follows the MLP.
+        layer_norm: LayerNorm on the input, after each MLP block and on the GRU output (the
+            reference's). Off, training runs about 3x faster on CPU, where XLA's LayerNorm backward
+            costs several times the Dense layers around it; inputs must then be on a unit scale.
     """
 
     hidden: int = 64
     mlp_layers: int = 2
     activation: str = "relu"
     recurrent: bool = True
+    layer_norm: bool = True
 
     def setup(self) -> None:
-        self.torso = MLP((self.hidden,) * self.mlp_layers, activation=self.activation)
+        self.torso = MLP(
+            (self.hidden,) * self.mlp_layers,
+            activation=self.activation,
+            layer_norm=self.layer_norm,
+            input_norm=self.layer_norm,
+        )
         if self.recurrent:
-            self.rnn = ResetGRU(self.hidden)
+            self.rnn = ResetGRU(self.hidden, layer_norm=self.layer_norm)
 
     def __call__(self, carry: Array, xs: Array, resets: Array) -> tuple[Array, Array]:
         """``carry (B, H), xs (T, B, F), resets (T, B) -> (carry, features (T, B, H))``."""
@@ -329,6 +345,7 @@ class Actor(nn.Module):
         mlp_layers: number of MLP blocks before the GRU.
         activation: MLP activation name.
         recurrent: MLP → GRU → head when True, MLP → head when False.
+        layer_norm: LayerNorms in the trunk (see :class:`Trunk`).
     """
 
     num_actions: Sequence[int]
@@ -336,9 +353,12 @@ class Actor(nn.Module):
     mlp_layers: int = 2
     activation: str = "relu"
     recurrent: bool = True
+    layer_norm: bool = True
 
     def setup(self) -> None:
-        self.trunk = Trunk(self.hidden, self.mlp_layers, self.activation, self.recurrent)
+        self.trunk = Trunk(
+            self.hidden, self.mlp_layers, self.activation, self.recurrent, self.layer_norm
+        )
         self.head = CategoricalHead(self.num_actions)
 
     def __call__(
@@ -370,15 +390,19 @@ class Critic(nn.Module):
         mlp_layers: number of MLP blocks before the GRU.
         activation: MLP activation name.
         recurrent: MLP → GRU → value when True, MLP → value when False.
+        layer_norm: LayerNorms in the trunk (see :class:`Trunk`).
     """
 
     hidden: int = 64
     mlp_layers: int = 2
     activation: str = "relu"
     recurrent: bool = True
+    layer_norm: bool = True
 
     def setup(self) -> None:
-        self.trunk = Trunk(self.hidden, self.mlp_layers, self.activation, self.recurrent)
+        self.trunk = Trunk(
+            self.hidden, self.mlp_layers, self.activation, self.recurrent, self.layer_norm
+        )
         self.head = ValueHead()
 
     def __call__(self, carry: Array, state: Array, resets: Array) -> tuple[Array, Array]:

@@ -64,16 +64,25 @@ def register_policy(name: str, factory: Callable[..., Policy]) -> None:
 
 
 def make_policy(name: str, env: MultiAgentEnv, **kwargs: Any) -> Policy:
-    """Builds a registered scripted policy for ``env``.
+    """Builds a registered scripted policy for ``env``, or loads a trained one from a run directory.
+
+    ``name`` is a registered name (``rules``, ``random``) or the path of a ``stigmax train`` run, whose
+    latest checkpoint is loaded (:func:`stigmax.train.load_policy`).
 
     Raises:
         ValueError: for an unknown name or a policy that does not support this scenario.
     """
     # Importing the modules fills the table; kept lazy so `import stigmax` stays light.
     from stigmax.policies import foraging  # noqa: F401
+    from stigmax.train import is_run_dir, load_policy
 
+    if name not in _POLICIES and is_run_dir(name):
+        return load_policy(name, env, **kwargs)
     if name not in _POLICIES:
-        raise ValueError(f"unknown policy {name!r}; available: {', '.join(sorted(_POLICIES))}")
+        raise ValueError(
+            f"unknown policy {name!r}; available: {', '.join(sorted(_POLICIES))}, or the "
+            f"directory of a trained run"
+        )
     return _POLICIES[name](env, **kwargs)
 
 

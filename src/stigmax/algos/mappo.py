@@ -1,0 +1,630 @@
+"""Recurrent MAPPO (and IPPO) with a centralized critic: one jittable ``train(key)`` per configuration.
+
+One actor, shared by all agents, acts on each agent's local observation (MLP → GRU → policy head); a
+separate critic (MLP → GRU → value head) reads the env's agent-specific global state, which pools over
+the alive agents, so one critic serves any swarm size (``critic="local"`` gives IPPO: the critic reads
+the local observation). Both can be feed-forward (``recurrent=False``). Everything is built from
+:mod:`stigmax.algos.ppo_core` and :mod:`stigmax.nets`; the networks are injected (any flax modules with
+the :class:`stigmax.nets.Actor` / :class:`stigmax.nets.Critic` call convention, whose action
+distribution has ``sample``, ``log_prob``, ``entropy`` and ``mode``).
+
+Data layout. ``E`` environments × ``N`` agent slots are flattened to ``B = E·N`` sequences. A rollout
+of ``T`` steps is stored time-major ``(T, B, ...)``; training cuts each sequence into ``T / chunk_len``
+chunks that start from the hidden state stored during the rollout (:func:`ppo_core.chunk_sequences`).
+
+# Important: which done does what.
+# * The hidden state is reset by the *previous* step's ``info["episode_done"]`` (broadcast to the agents):
+#   ``resets[t]`` is True when ``obs[t]`` is an episode's first observation. The trainer keeps it as
+#   ``last_done`` between steps and rollouts (True at the very start).
+# * GAE's ``dones[t]`` is the step's own per-agent ``terminated`` (task end or the agent's loss): it zeroes
+#   the bootstrap. ``truncated[t]`` (the time limit, and not terminated) cuts the recursion but
+#   bootstraps from ``V(final_global_state[t])`` (or the final local observation for IPPO), the
+#   critic's value of the state before the auto-reset, with its hidden state carried on.
+# * Losses and advantage statistics count an entry only if the agent was alive *before* the step
+#   (``alive_of(state)``): dead agents and inactive slots change nothing.
+
+Returns and metrics are per episode: ``return`` is the sum of rewards over agents and steps, the scale
+:func:`stigmax.rollout.make_evaluate` reports; the critic learns per-agent returns.
+
+Devices. With ``shard=True`` the environment axis of everything batched (env states, observations,
+hidden states) is split across ``jax.devices()`` with :mod:`jax.sharding`; network params and optimiser
+state are replicated and XLA inserts the gradient all-reduce. The result matches the single-device run up
+to floating-point summation order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from stigmax.algos import curriculum as cur
+from stigmax.algos.ppo_core import (
+    LossInfo,
+    RunningMoments,
+    ValueNormalizer,
+    chunk_sequences,
+    chunk_start_carries,
+    gae,
+    make_optimizer,
+    masked_mean,
+    next_values_from,
+    normalize_advantages,
+    ppo_losses,
+)
+from stigmax.core import params as P
+from stigmax.core.env import MultiAgentEnv
+from stigmax.core.spaces import Discrete, MultiDiscrete
+from stigmax.nets import Actor, Critic
+
+Array = jax.Array
+PyTree = Any
+
+
+# ------------------------------------------------------------------------------------------ config
+@dataclasses.dataclass(frozen=True)
+class MAPPOConfig:
+    """Hyper-parameters. Defaults follow the MAPPO reference (``shared/MAPPO_NOTES.md``) except where a
+    field's doc says otherwise; every one is validated by :func:`make_config`."""
+
+    num_envs: int = P.param(32, lo=1, hi=1 << 16, doc="Parallel environments.")
+    rollout_len: int = P.param(
+        40, lo=1, hi=100_000, doc="Steps per environment per update (T); a multiple of chunk_len."
+    )
+    total_env_steps: int = P.param(
+        1_000_000, lo=1, hi=1 << 40, doc="Environment steps to train (summed over environments)."
+    )
+    epochs: int = P.param(5, lo=1, hi=100, doc="PPO epochs per update (reference: 5-15).")
+    num_minibatches: int = P.param(
+        1, lo=1, hi=4096, doc="Mini-batches per epoch; the reference uses 1 (one large batch)."
+    )
+    chunk_len: int = P.param(10, lo=1, hi=100_000, doc="BPTT chunk length (reference: 10).")
+    gamma: float = P.param(0.99, lo=0.0, hi=1.0, doc="Discount.")
+    gae_lambda: float = P.param(0.95, lo=0.0, hi=1.0, doc="GAE lambda.")
+    actor_lr: float = P.param(5e-4, lo=0.0, hi=1.0, doc="Actor Adam learning rate.")
+    critic_lr: float = P.param(5e-4, lo=0.0, hi=1.0, doc="Critic Adam learning rate.")
+    anneal_lr: bool = P.param(False, doc="Linearly anneal both learning rates to 0.")
+    adam_eps: float = P.param(1e-5, lo=0.0, hi=1.0, doc="Adam epsilon.")
+    max_grad_norm: float = P.param(10.0, lo=0.0, hi=1e6, doc="Global gradient-norm clip.")
+    clip_eps: float = P.param(0.2, lo=0.0, hi=1.0, doc="PPO ratio clip.")
+    value_clip: float = P.param(0.2, lo=0.0, hi=1e6, doc="Value clip around the old value.")
+    huber_delta: float = P.param(10.0, lo=0.0, hi=1e6, doc="Huber delta of the value loss.")
+    ent_coef: float = P.param(0.01, lo=0.0, hi=10.0, doc="Entropy bonus coefficient.")
+    vf_coef: float = P.param(1.0, lo=0.0, hi=100.0, doc="Value loss coefficient.")
+    value_norm: bool = P.param(True, doc="Running value normalisation (debiased EMA).")
+    value_norm_decay: float = P.param(0.99999, lo=0.0, hi=1.0, doc="Value-norm EMA decay.")
+    hidden: int = P.param(64, lo=1, hi=4096, doc="MLP width and GRU state size.")
+    mlp_layers: int = P.param(2, lo=1, hi=16, doc="MLP blocks before the GRU.")
+    activation: str = P.param(
+        "relu", choices=("relu", "tanh", "elu", "gelu"), doc="MLP activation."
+    )
+    recurrent: bool = P.param(True, doc="GRU in actor and critic; False = feed-forward.")
+    layer_norm: bool = P.param(
+        True, doc="LayerNorms in the trunks (reference); off trains ~3x faster on CPU."
+    )
+    critic: str = P.param(
+        "centralized", choices=("centralized", "local"), doc="centralized = MAPPO, local = IPPO."
+    )
+    shard: bool = P.param(True, doc="Split environments across all local devices.")
+
+
+def make_config(overrides: Mapping[str, Any] | None = None) -> MAPPOConfig:
+    """A validated :class:`MAPPOConfig`; unknown keys and bad values raise naming the field."""
+    cfg = P.apply(MAPPOConfig(), dict(overrides or {}), "mappo")
+    if cfg.rollout_len % cfg.chunk_len != 0:
+        raise ValueError(
+            f"mappo: 'rollout_len' = {cfg.rollout_len} must be a multiple of 'chunk_len' = "
+            f"{cfg.chunk_len} (chunks never cross the rollout boundary)"
+        )
+    return cfg
+
+
+# ------------------------------------------------------------------------------------------ state
+@struct.dataclass
+class RunnerState:
+    """Everything with a leading environment (or env × agent) axis: what sharding splits."""
+
+    env_state: Any  # batched env state, leaves (E, ...)
+    obs: Array  # (E, N, F)
+    last_done: Array  # (E,) bool: the previous step ended the episode (resets the hidden state)
+    actor_carry: Array  # (E * N, Ha)
+    critic_carry: Array  # (E * N, Hc)
+    ep_return: Array  # (E,) float32 return so far of the running episode
+
+
+@struct.dataclass
+class TrainState:
+    """The whole training state: checkpointing it and restoring it resumes training exactly."""
+
+    actor_params: PyTree
+    critic_params: PyTree
+    actor_opt: PyTree
+    critic_opt: PyTree
+    value_stats: RunningMoments
+    runner: RunnerState
+    curriculum: cur.CurriculumState
+    key: Array  # (2,) uint32
+    update: Array  # () int32 updates done
+    env_steps: Array  # () int32 environment steps done (summed over environments)
+
+
+@struct.dataclass
+class Transition:
+    """One rollout step of every (env, agent) pair, flattened to ``B = E * N``."""
+
+    obs: Array  # (B, F)
+    critic_in: Array  # (B, G)
+    action: Array  # (B, K)
+    log_prob: Array  # (B,)
+    value: Array  # (B,) critic output (normalised scale when value_norm)
+    reward: Array  # (B,)
+    terminated: Array  # (B,)
+    truncated: Array  # (B,) time limit and not terminated
+    final_value: Array  # (B,) raw-scale V(state before auto-reset), used where truncated
+    alive: Array  # (B,) alive before the step
+    reset: Array  # (B,) this step's obs starts an episode
+    actor_h: Array  # (B, Ha) carry passed into the actor's step
+    critic_h: Array  # (B, Hc) carry passed into the critic's step
+
+
+UPDATE_METRICS = (
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "grad_norm_actor",
+    "grad_norm_critic",
+    "value_mean",
+    "advantage_std",
+    "reward_mean",
+    "alive_share",
+    "episodes",
+    "stage",
+    "promoted",
+)
+
+
+def action_nvec(env: MultiAgentEnv) -> tuple[int, ...]:
+    """The choices per sub-action of a (Multi)Discrete action space."""
+    space = env.action_space()
+    if isinstance(space, MultiDiscrete):
+        return tuple(int(n) for n in np.asarray(space.nvec).reshape(-1))
+    if isinstance(space, Discrete):
+        return (int(space.n),)
+    raise ValueError(
+        f"MAPPO needs a Discrete or MultiDiscrete action space; {env.env_id} has {space!r}"
+    )
+
+
+def default_networks(env: MultiAgentEnv, config: MAPPOConfig) -> tuple[nn.Module, nn.Module]:
+    """The reference networks: MLP → GRU → head for actor and critic (feed-forward if configured)."""
+    kwargs = dict(
+        hidden=config.hidden,
+        mlp_layers=config.mlp_layers,
+        activation=config.activation,
+        recurrent=config.recurrent,
+        layer_norm=config.layer_norm,
+    )
+    return Actor(num_actions=action_nvec(env), **kwargs), Critic(**kwargs)
+
+
+# ------------------------------------------------------------------------------------------ trainer
+class MAPPO:
+    """A recurrent MAPPO/IPPO trainer for one env, config, curriculum and pair of networks.
+
+    ``init(key)`` builds a :class:`TrainState`; ``update(state)`` runs one rollout and one PPO update;
+    ``run(state, n)`` runs ``n`` updates in one ``lax.scan``; :func:`make_train` wraps them into the
+    single pure ``train(key)``. All are jittable and ``vmap`` over seeds.
+    """
+
+    def __init__(
+        self,
+        env: MultiAgentEnv,
+        config: MAPPOConfig | None = None,
+        curriculum: cur.Curriculum | None = None,
+        actor: nn.Module | None = None,
+        critic: nn.Module | None = None,
+    ):
+        self.env = env
+        self.config = config = config or MAPPOConfig()
+        default_actor, default_critic = default_networks(env, config)
+        self.actor = actor if actor is not None else default_actor
+        self.critic = critic if critic is not None else default_critic
+        self.num_agents = env.num_agents
+        self.batch = config.num_envs * env.num_agents
+        self.steps_per_update = config.num_envs * config.rollout_len
+        self.num_updates = max(1, config.total_env_steps // self.steps_per_update)
+        if (self.batch * (config.rollout_len // config.chunk_len)) % config.num_minibatches:
+            raise ValueError(
+                f"mappo: 'num_minibatches' = {config.num_minibatches} must divide the "
+                f"{self.batch * (config.rollout_len // config.chunk_len)} training chunks "
+                f"(num_envs x agents x rollout_len / chunk_len)"
+            )
+        self.curriculum = curriculum or cur.Curriculum.single()
+        probe_metrics = self._metric_names()
+        self.metric_names = probe_metrics
+        self.tables = cur.compile_curriculum(self.curriculum, env, probe_metrics)
+        self.normalizer = ValueNormalizer(decay=config.value_norm_decay)
+        self.actor_tx = make_optimizer(
+            self._schedule(config.actor_lr), config.max_grad_norm, config.adam_eps
+        )
+        self.critic_tx = make_optimizer(
+            self._schedule(config.critic_lr), config.max_grad_norm, config.adam_eps
+        )
+        self.mesh = None
+        if config.shard and len(jax.devices()) > 1:
+            devices = jax.devices()
+            if config.num_envs % len(devices):
+                raise ValueError(
+                    f"mappo: 'num_envs' = {config.num_envs} must be a multiple of the "
+                    f"{len(devices)} local devices to shard (or set shard=false)"
+                )
+            self.mesh = Mesh(np.asarray(devices), ("envs",))
+
+    # ---------------------------------------------------------------- helpers
+    def _schedule(self, lr: float) -> optax.ScalarOrSchedule:
+        if not self.config.anneal_lr:
+            return lr
+        steps = self.num_updates * self.config.epochs * self.config.num_minibatches
+        return optax.linear_schedule(lr, 0.0, max(steps, 1))
+
+    def _metric_names(self) -> tuple[str, ...]:
+        key = jax.random.PRNGKey(0)
+        _obs, state = jax.eval_shape(self.env.reset, key)
+        actions = jax.eval_shape(lambda: self.env.action_space().sample(key, self.num_agents))
+        info = jax.eval_shape(self.env.step, key, state, actions)[5]
+        return (*sorted(info["metrics"]), cur.RETURN_METRIC)
+
+    def _critic_input(self, obs: Array, env_state: Any, params: Any) -> Array:
+        if self.config.critic == "local":
+            return obs
+        return jax.vmap(self.env.global_state, in_axes=(0, None))(env_state, params)
+
+    def _flat(self, x: Array) -> Array:
+        return x.reshape((self.batch, *x.shape[2:]))
+
+    def _constrain(self, runner: RunnerState) -> RunnerState:
+        """Pins the env axis of every runner leaf to the device mesh (no-op on one device)."""
+        if self.mesh is None:
+            return runner
+        sharding = NamedSharding(self.mesh, PartitionSpec("envs"))
+        return jax.tree_util.tree_map(
+            lambda x: jax.lax.with_sharding_constraint(x, sharding), runner
+        )
+
+    def stage_params(self, stage: Array) -> Any:
+        """The env params of a curriculum stage (traced)."""
+        return self.tables.stage_params(stage)
+
+    # ---------------------------------------------------------------- init
+    def _fresh_runner(self, key: Array, params: Any) -> RunnerState:
+        e = self.config.num_envs
+        obs, env_state = self.env.reset_batch(jax.random.split(key, e), params)
+        runner = RunnerState(
+            env_state=env_state,
+            obs=obs,
+            last_done=jnp.ones((e,), bool),
+            actor_carry=self.actor.initialize_carry(self.batch),
+            critic_carry=self.critic.initialize_carry(self.batch),
+            ep_return=jnp.zeros((e,), jnp.float32),
+        )
+        return self._constrain(runner)
+
+    def init(self, key: Array) -> TrainState:
+        """A fresh train state: initialised networks and optimisers, reset environments, stage 0."""
+        k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
+        params = self.stage_params(jnp.zeros((), jnp.int32))
+        runner = self._fresh_runner(k_env, params)
+        obs = self._flat(runner.obs)[None]
+        resets = jnp.ones((1, self.batch), bool)
+        actor_params = self.actor.init(k_actor, runner.actor_carry, obs, resets)
+        critic_in = self._flat(self._critic_input(runner.obs, runner.env_state, params))[None]
+        critic_params = self.critic.init(k_critic, runner.critic_carry, critic_in, resets)
+        return TrainState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            actor_opt=self.actor_tx.init(actor_params),
+            critic_opt=self.critic_tx.init(critic_params),
+            value_stats=self.normalizer.init(),
+            runner=runner,
+            curriculum=cur.init_curriculum_state(self.tables),
+            key=k_next,
+            update=jnp.zeros((), jnp.int32),
+            env_steps=jnp.zeros((), jnp.int32),
+        )
+
+    # ---------------------------------------------------------------- rollout
+    def _raw_value(self, stats: RunningMoments, v: Array) -> Array:
+        return self.normalizer.denormalize(stats, v) if self.config.value_norm else v
+
+    def _rollout(
+        self, ts: TrainState, key: Array, params: Any
+    ) -> tuple[RunnerState, Transition, Array, dict[str, Array]]:
+        cfg, e, n = self.config, self.config.num_envs, self.num_agents
+
+        def step(carry: tuple, key_t: Array) -> tuple[tuple, tuple]:
+            runner = carry
+            k_act, k_env = jax.random.split(key_t)
+            reset = jnp.repeat(runner.last_done, n)  # (B,)
+            obs = self._flat(runner.obs)
+            critic_in = self._flat(self._critic_input(runner.obs, runner.env_state, params))
+            alive = self._flat(jax.vmap(self.env.alive_of)(runner.env_state))
+            actor_carry, dist = self.actor.apply(
+                ts.actor_params, runner.actor_carry, obs, reset, method="step"
+            )
+            action = dist.sample(k_act)
+            log_prob = dist.log_prob(action)
+            critic_carry, value = self.critic.apply(
+                ts.critic_params, runner.critic_carry, critic_in, reset, method="step"
+            )
+            env_actions = action.reshape((e, n, *action.shape[1:]))
+            if len(action_nvec(self.env)) == 1 and isinstance(self.env.action_space(), Discrete):
+                env_actions = env_actions[..., 0]
+            next_obs, env_state, reward, terminated, truncated, info = self.env.step_batch(
+                jax.random.split(k_env, e), runner.env_state, env_actions, params
+            )
+            trunc = truncated & ~terminated
+
+            def final_values() -> Array:
+                final_in = (
+                    info["final_observation"]
+                    if cfg.critic == "local"
+                    else info["final_global_state"]
+                )
+                no_reset = jnp.zeros((self.batch,), bool)
+                _, v = self.critic.apply(
+                    ts.critic_params, critic_carry, self._flat(final_in), no_reset, method="step"
+                )
+                return self._raw_value(ts.value_stats, v)
+
+            final_value = jax.lax.cond(
+                jnp.any(trunc), final_values, lambda: jnp.zeros((self.batch,), jnp.float32)
+            )
+            done = info["episode_done"]  # (E,)
+            ep_return = runner.ep_return + jnp.sum(reward, axis=1)
+            record = jnp.stack(
+                [info["metrics"][k] for k in self.metric_names[:-1]] + [ep_return], axis=1
+            )  # (E, M)
+            transition = Transition(
+                obs=obs,
+                critic_in=critic_in,
+                action=action,
+                log_prob=log_prob,
+                value=value,
+                reward=self._flat(reward),
+                terminated=self._flat(terminated),
+                truncated=self._flat(trunc),
+                final_value=final_value,
+                alive=alive,
+                reset=reset,
+                actor_h=runner.actor_carry,
+                critic_h=runner.critic_carry,
+            )
+            runner = RunnerState(
+                env_state=env_state,
+                obs=next_obs,
+                last_done=done,
+                actor_carry=actor_carry,
+                critic_carry=critic_carry,
+                ep_return=jnp.where(done, 0.0, ep_return),
+            )
+            return self._constrain(runner), (transition, record, done)
+
+        runner, (traj, records, dones) = jax.lax.scan(
+            step, ts.runner, jax.random.split(key, cfg.rollout_len)
+        )
+        # Bootstrap after the last step: the critic's value of the next observation, carry carried on.
+        reset = jnp.repeat(runner.last_done, n)
+        critic_in = self._flat(self._critic_input(runner.obs, runner.env_state, params))
+        _, last_value = self.critic.apply(
+            ts.critic_params, runner.critic_carry, critic_in, reset, method="step"
+        )
+        episodes = {"records": records, "dones": dones}  # (T, E, M), (T, E)
+        return runner, traj, self._raw_value(ts.value_stats, last_value), episodes
+
+    # ---------------------------------------------------------------- update
+    def _advantages(
+        self, traj: Transition, last_value: Array, stats: RunningMoments
+    ) -> tuple[Array, Array]:
+        values = self._raw_value(stats, traj.value)
+        next_values = next_values_from(values, last_value)
+        next_values = jnp.where(traj.truncated, traj.final_value, next_values)
+        return gae(
+            traj.reward,
+            values,
+            next_values,
+            traj.terminated,
+            self.config.gamma,
+            self.config.gae_lambda,
+            truncated=traj.truncated,
+        )
+
+    def _loss(
+        self,
+        actor_params: PyTree,
+        critic_params: PyTree,
+        batch: dict[str, Array],
+        stats: RunningMoments,
+    ) -> tuple[Array, LossInfo]:
+        cfg = self.config
+        _, dist = self.actor.apply(actor_params, batch["actor_h0"], batch["obs"], batch["reset"])
+        _, values = self.critic.apply(
+            critic_params, batch["critic_h0"], batch["critic_in"], batch["reset"]
+        )
+        targets = batch["returns"]
+        if cfg.value_norm:
+            targets = self.normalizer.normalize(stats, targets)
+        return ppo_losses(
+            dist.log_prob(batch["action"]),
+            batch["log_prob"],
+            batch["advantages"],
+            values,
+            batch["value"],
+            targets,
+            dist.entropy(),
+            batch["alive"],
+            clip_eps=cfg.clip_eps,
+            value_clip=cfg.value_clip,
+            huber_delta=cfg.huber_delta,
+            ent_coef=cfg.ent_coef,
+            vf_coef=cfg.vf_coef,
+        )
+
+    def update(self, ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
+        """One rollout of ``rollout_len`` steps in every env, then ``epochs`` PPO epochs on it."""
+        cfg = self.config
+        key, k_roll, k_train, k_reset = jax.random.split(ts.key, 4)
+        params = self.stage_params(ts.curriculum.stage)
+        runner, traj, last_value, episodes = self._rollout(ts, k_roll, params)
+
+        advantages, returns = self._advantages(traj, last_value, ts.value_stats)
+        stats = ts.value_stats
+        if cfg.value_norm:
+            stats = self.normalizer.update(stats, returns, traj.alive)
+        norm_adv = normalize_advantages(advantages, traj.alive)
+
+        data = {
+            "obs": traj.obs,
+            "critic_in": traj.critic_in,
+            "action": traj.action,
+            "log_prob": traj.log_prob,
+            "value": traj.value,
+            "alive": traj.alive,
+            "reset": traj.reset,
+            "advantages": norm_adv,
+            "returns": returns,
+        }
+        chunks = chunk_sequences(data, cfg.chunk_len)  # leaves (L, C*B, ...)
+        chunks["actor_h0"] = chunk_start_carries(traj.actor_h, cfg.chunk_len)  # (C*B, H)
+        chunks["critic_h0"] = chunk_start_carries(traj.critic_h, cfg.chunk_len)
+        num_chunks = chunks["actor_h0"].shape[0]
+        mb_size = num_chunks // cfg.num_minibatches
+        grad_fn = jax.value_and_grad(self._loss, argnums=(0, 1), has_aux=True)
+
+        def minibatch(carry: tuple, idx: Array) -> tuple[tuple, tuple]:
+            actor_params, critic_params, actor_opt, critic_opt = carry
+            batch = {
+                k: (jnp.take(v, idx, axis=0) if k.endswith("_h0") else jnp.take(v, idx, axis=1))
+                for k, v in chunks.items()
+            }
+            (_, info), (g_actor, g_critic) = grad_fn(actor_params, critic_params, batch, stats)
+            up_a, actor_opt = self.actor_tx.update(g_actor, actor_opt, actor_params)
+            up_c, critic_opt = self.critic_tx.update(g_critic, critic_opt, critic_params)
+            actor_params = optax.apply_updates(actor_params, up_a)
+            critic_params = optax.apply_updates(critic_params, up_c)
+            norms = (optax.tree.norm(g_actor), optax.tree.norm(g_critic))
+            return (actor_params, critic_params, actor_opt, critic_opt), (info, norms)
+
+        def epoch(carry: tuple, key_e: Array) -> tuple[tuple, tuple]:
+            perm = jax.random.permutation(key_e, num_chunks)
+            idx = perm.reshape((cfg.num_minibatches, mb_size))
+            return jax.lax.scan(minibatch, carry, idx)
+
+        carry0 = (ts.actor_params, ts.critic_params, ts.actor_opt, ts.critic_opt)
+        (actor_params, critic_params, actor_opt, critic_opt), (infos, norms) = jax.lax.scan(
+            epoch, carry0, jax.random.split(k_train, cfg.epochs)
+        )
+
+        # Curriculum bookkeeping: finished episodes of this rollout enter the window, in time order.
+        cstate = ts.curriculum
+        records = episodes["records"].reshape((-1, len(self.metric_names)))
+        dones = episodes["dones"].reshape(-1)
+        cstate = cur.record_episodes(cstate, records, dones)
+        cstate = cstate.replace(stage_steps=cstate.stage_steps + self.steps_per_update)
+        promote = cur.should_promote(cstate, self.tables)
+        cstate = cur.advance(cstate, promote)
+        # On promotion every env restarts under the new stage's params.
+        runner = jax.lax.cond(
+            promote,
+            lambda: self._fresh_runner(k_reset, self.stage_params(cstate.stage)),
+            lambda: runner,
+        )
+
+        n_done = jnp.sum(dones)
+        episode_means = {
+            f"episode/{name}": jnp.where(
+                n_done > 0,
+                jnp.sum(jnp.where(dones[:, None], records, 0.0), axis=0)[i]
+                / jnp.maximum(n_done, 1),
+                jnp.nan,
+            )
+            for i, name in enumerate(self.metric_names)
+        }
+        metrics = {
+            "policy_loss": jnp.mean(infos.policy_loss),
+            "value_loss": jnp.mean(infos.value_loss),
+            "entropy": jnp.mean(infos.entropy),
+            "approx_kl": jnp.mean(infos.approx_kl),
+            "clip_fraction": jnp.mean(infos.clip_fraction),
+            "grad_norm_actor": jnp.mean(norms[0]),
+            "grad_norm_critic": jnp.mean(norms[1]),
+            "value_mean": masked_mean(self._raw_value(stats, traj.value), traj.alive),
+            "advantage_std": jnp.sqrt(
+                masked_mean(
+                    jnp.square(advantages - masked_mean(advantages, traj.alive)), traj.alive
+                )
+            ),
+            "reward_mean": masked_mean(traj.reward, traj.alive),
+            "alive_share": jnp.mean(traj.alive.astype(jnp.float32)),
+            "episodes": n_done.astype(jnp.float32),
+            "stage": cstate.stage.astype(jnp.float32),
+            "promoted": promote.astype(jnp.float32),
+            **episode_means,
+        }
+        new_ts = TrainState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            value_stats=stats,
+            runner=runner,
+            curriculum=cstate,
+            key=key,
+            update=ts.update + 1,
+            env_steps=ts.env_steps + self.steps_per_update,
+        )
+        return new_ts, metrics
+
+    def run(self, ts: TrainState, num_updates: int) -> tuple[TrainState, dict[str, Array]]:
+        """``num_updates`` updates in one ``lax.scan``; metrics stacked ``(num_updates,)``."""
+        return jax.lax.scan(lambda s, _: self.update(s), ts, None, length=num_updates)
+
+
+def make_train(
+    config: MAPPOConfig | Mapping[str, Any] | None = None,
+    env: MultiAgentEnv | None = None,
+    curriculum: cur.Curriculum | None = None,
+    actor: nn.Module | None = None,
+    critic: nn.Module | None = None,
+) -> Callable[[Array], tuple[TrainState, dict[str, Array]]]:
+    """``train(key) -> (final TrainState, per-update metrics)``: pure, jittable, ``vmap`` s over seeds.
+
+    Args:
+        config: a :class:`MAPPOConfig` or its overrides.
+        env: the environment (default: ``foraging-v0`` with default settings).
+        curriculum: stages of env params (default: one stage, the env's params).
+        actor: actor network (default: :func:`default_networks`).
+        critic: critic network.
+    """
+    if not isinstance(config, MAPPOConfig):
+        config = make_config(config)
+    if env is None:
+        from stigmax.core.registry import make
+
+        env = make("foraging-v0")
+    trainer = MAPPO(env, config, curriculum, actor, critic)
+
+    def train(key: Array) -> tuple[TrainState, dict[str, Array]]:
+        return trainer.run(trainer.init(key), trainer.num_updates)
+
+    train.trainer = trainer  # type: ignore[attr-defined]
+    return train

@@ -1,0 +1,386 @@
+"""The training runner behind ``stigmax train``: config → run directory → checkpoints → policy.
+
+A train config is a YAML mapping with four sections, every key validated::
+
+    env: foraging-v0            # registered env id
+    env_config: {...}           # make(env, **env_config): static config and default params
+    algo: {...}                 # MAPPOConfig overrides (stigmax.algos.mappo)
+    curriculum: {window, stages: [{name, params, metric, threshold, budget}, ...]}   # optional
+    run: {...}                  # RunConfig below: seed, logging, evaluation, checkpoints
+
+``--set section.key=value`` overrides any entry (``--set algo.actor_lr=1e-3``). A run directory holds the
+resolved ``config.yaml``, ``metrics.jsonl`` (one line per logged chunk of updates, plus evaluation
+lines), TensorBoard events under ``tb/`` and orbax checkpoints under ``checkpoints/``. Checkpoints hold
+the whole :class:`~stigmax.algos.mappo.TrainState` (params, optimiser states, value-normaliser moments,
+env states, hidden states, PRNG key, counters, curriculum position), so ``--resume`` continues exactly:
+``N`` updates straight and ``N/2`` + resume + ``N/2`` give bit-identical parameters.
+
+Training runs in jitted chunks of ``log_every`` updates; between chunks the host logs, checks for NaN
+(stopping before any checkpoint is written), evaluates the greedy policy and checkpoints.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime as _dt
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import yaml
+
+from stigmax.algos import curriculum as cur
+from stigmax.algos.mappo import MAPPO, TrainState, make_config
+from stigmax.core import params as P
+from stigmax.core.env import MultiAgentEnv
+from stigmax.core.registry import make
+
+CONFIG_FILE = "config.yaml"
+CHECKPOINT_DIR = "checkpoints"
+SECTIONS = ("env", "env_config", "algo", "curriculum", "run")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Runner settings: what happens between jitted chunks of updates."""
+
+    seed: int = P.param(0, lo=0, hi=2**31 - 1, doc="Training seed.")
+    log_every: int = P.param(10, lo=1, hi=1_000_000, doc="Updates per jitted chunk and log line.")
+    eval_every: int = P.param(
+        50, lo=0, hi=1_000_000, doc="Updates between greedy evaluations; 0 = only at the end."
+    )
+    eval_episodes: int = P.param(16, lo=1, hi=100_000, doc="Episodes per evaluation.")
+    eval_deterministic: bool = P.param(True, doc="Evaluate the greedy (mode) policy.")
+    checkpoint_every: int = P.param(
+        50, lo=1, hi=1_000_000, doc="Updates between checkpoints (rounded up to log_every)."
+    )
+    keep_checkpoints: int = P.param(3, lo=1, hi=1000, doc="Checkpoints kept on disk.")
+    progress: bool = P.param(True, doc="Progress bar on a terminal.")
+
+
+# ------------------------------------------------------------------------------------------ config
+def default_config() -> dict[str, Any]:
+    """The config every file is merged onto."""
+    return {"env": "foraging-v0", "env_config": {}, "algo": {}, "curriculum": None, "run": {}}
+
+
+def apply_overrides(config: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """Applies ``{"section.key": value}`` overrides (``env`` takes a plain value) to a config copy."""
+    out = copy.deepcopy(config)
+    for dotted, value in overrides.items():
+        section, _, key = dotted.partition(".")
+        if section not in SECTIONS:
+            raise ValueError(P.unknown_key_message("train config", section, SECTIONS))
+        if section == "env":
+            if key:
+                raise ValueError(f"train config: 'env' takes a value, not keys; got '{dotted}'")
+            out["env"] = value
+            continue
+        if not key:
+            raise ValueError(
+                f"train config: override '{dotted}' needs a key, e.g. '{section}.<key>=value'"
+            )
+        if section == "curriculum":
+            spec = dict(out.get("curriculum") or {"stages": [{"name": "main"}]})
+            if key != "window":
+                raise ValueError(
+                    "train config: only 'curriculum.window' can be set from the command line; "
+                    "edit the stages in the YAML file"
+                )
+            spec["window"] = value
+            out["curriculum"] = spec
+            continue
+        out[section] = {**(out.get(section) or {}), key: value}
+    return out
+
+
+def load_config(
+    path: str | Path | None, overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Reads a train config file (or the defaults when ``path`` is None) and applies overrides.
+
+    Returns the raw, merged config; :func:`build` validates it.
+    """
+    config = default_config()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"train config: no such file: {path}")
+        raw = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(raw, Mapping):
+            raise ValueError(f"train config {path}: expected a mapping at the top, got {raw!r}")
+        for key in raw:
+            if key not in SECTIONS:
+                raise ValueError(P.unknown_key_message(f"train config {path}", key, SECTIONS))
+        for section in ("env_config", "algo", "run"):
+            if raw.get(section) is not None and not isinstance(raw[section], Mapping):
+                raise ValueError(
+                    f"train config {path}: '{section}' must be a mapping, got {raw[section]!r}"
+                )
+        config.update({k: v for k, v in raw.items() if v is not None or k == "curriculum"})
+    return apply_overrides(config, overrides or {})
+
+
+@dataclasses.dataclass
+class Setup:
+    """A validated config turned into objects: env, trainer, runner settings."""
+
+    config: dict[str, Any]
+    env: MultiAgentEnv
+    trainer: MAPPO
+    run: RunConfig
+
+
+def build(config: Mapping[str, Any]) -> Setup:
+    """Validates a merged config and builds the env, curriculum and trainer.
+
+    Raises:
+        ValueError: naming the section, key and allowed values of the first bad entry.
+    """
+    config = dict(config)
+    env_id = config.get("env")
+    if not isinstance(env_id, str):
+        raise ValueError(f"train config: 'env' must be an env id string, got {env_id!r}")
+    env = make(env_id, **dict(config.get("env_config") or {}))
+    algo = make_config(config.get("algo") or {})
+    run = P.apply(RunConfig(), dict(config.get("run") or {}), "run")
+    spec = config.get("curriculum")
+    curriculum = cur.Curriculum.from_dict(spec) if spec else None
+    trainer = MAPPO(env, algo, curriculum)
+    resolved = {
+        "env": env_id,
+        "env_config": dict(config.get("env_config") or {}),
+        "algo": dataclasses.asdict(algo),
+        "curriculum": trainer.curriculum.to_dict(),
+        "run": dataclasses.asdict(run),
+    }
+    return Setup(resolved, env, trainer, run)
+
+
+# ------------------------------------------------------------------------------------------ running
+def _host_means(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """Means over a chunk's updates; NaN (no finished episode) entries are skipped."""
+    out = {}
+    for k, v in jax.device_get(metrics).items():
+        arr = np.asarray(v, np.float64)
+        finite = arr[np.isfinite(arr)]
+        if k.startswith("episode/"):
+            out[k] = float(finite.mean()) if finite.size else float("nan")
+        else:
+            out[k] = float(arr.mean())
+    return out
+
+
+def evaluate_policy_now(
+    setup: Setup, ts: TrainState, episodes: int, seed: int, deterministic: bool
+) -> dict[str, float]:
+    """Greedy (or sampled) evaluation of the current actor on the curriculum's last stage."""
+    from stigmax.policies.learned import LearnedPolicy
+    from stigmax.rollout import make_evaluate
+
+    trainer = setup.trainer
+    policy = LearnedPolicy(setup.env, trainer.actor, ts.actor_params, deterministic)
+    last = jnp.asarray(trainer.tables.num_stages - 1, jnp.int32)
+    params = jax.tree_util.tree_map(np.asarray, trainer.stage_params(last))
+    evaluate = make_evaluate(setup.env, policy, episodes, int(params.max_steps))
+    metrics = jax.device_get(evaluate(jax.random.PRNGKey(seed), params))
+    return {f"eval/{k}": float(np.mean(v)) for k, v in metrics.items()}
+
+
+def _check_no_resume_overrides(overrides: Mapping[str, Any]) -> None:
+    bad = [k for k in overrides if not k.startswith("run.progress")]
+    if bad:
+        raise ValueError(
+            f"--resume continues a run exactly and takes no overrides except run.progress; got "
+            f"{', '.join(bad)}. Start a new run to change settings."
+        )
+
+
+def train(
+    config: str | Path | Mapping[str, Any] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    out: str | Path | None = None,
+    resume: str | Path | None = None,
+    max_updates: int | None = None,
+) -> Path:
+    """Trains from a config (path or mapping), or resumes ``resume``; returns the run directory.
+
+    Args:
+        config: a train YAML path, a raw config mapping, or None for the defaults.
+        overrides: ``{"section.key": value}``.
+        out: the run directory (default ``runs/<env>-<timestamp>``); must not hold another run.
+        resume: a run directory to continue from its latest checkpoint (``config`` must be None).
+        max_updates: stop after this many updates in total (for tests and time-boxed runs); the run
+            can be resumed later.
+
+    Raises:
+        ValueError: bad config, or an ``out`` that already holds a run.
+        stigmax.runlog.NonFiniteError: a loss or parameter became NaN/inf (nothing is checkpointed).
+    """
+    from stigmax.checkpoint import Checkpointer
+    from stigmax.cli import atomic_write_text
+    from stigmax.runlog import MetricsLog, Progress, TensorBoardLog, check_finite
+
+    overrides = dict(overrides or {})
+    if resume is not None:
+        if config is not None:
+            raise ValueError("give either a config or --resume RUN, not both")
+        _check_no_resume_overrides(overrides)
+        run_dir = Path(resume)
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise ValueError(f"--resume {run_dir}: no {CONFIG_FILE} there; not a stigmax run")
+        raw = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
+        raw = apply_overrides(raw, overrides)
+    else:
+        raw = (
+            apply_overrides({**default_config(), **config}, overrides)
+            if isinstance(config, Mapping)
+            else load_config(config, overrides)
+        )
+        run_dir = None
+    setup = build(raw)
+    trainer, rc = setup.trainer, setup.run
+    if run_dir is None:
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_dir = Path(out) if out is not None else Path("runs") / f"{setup.config['env']}-{stamp}"
+        if (run_dir / CONFIG_FILE).exists():
+            raise ValueError(
+                f"{run_dir} already holds a run; use --resume {run_dir} or a new --out"
+            )
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run_dir / CONFIG_FILE, yaml.safe_dump(setup.config, sort_keys=False))
+
+    chunk = rc.log_every
+    ckpt_every = -(-rc.checkpoint_every // chunk) * chunk
+    total = trainer.num_updates if max_updates is None else min(max_updates, trainer.num_updates)
+    init = jax.jit(trainer.init)
+    run_chunk = jax.jit(trainer.run, static_argnums=1)
+    key = jax.random.PRNGKey(rc.seed)
+
+    with Checkpointer(run_dir / CHECKPOINT_DIR, max_to_keep=rc.keep_checkpoints) as ckpt:
+        start = ckpt.latest_step() if resume is not None else None
+        if start is None:
+            ts = init(key)
+        else:
+            ts, _ = ckpt.restore(jax.eval_shape(init, key), start)
+        log = MetricsLog(run_dir / "metrics.jsonl")
+        if start is not None:
+            log.truncate_after(start)
+        done = int(ts.update)
+        agents_per_step = trainer.num_agents
+        with (
+            log,
+            TensorBoardLog(run_dir / "tb") as tb,
+            Progress(
+                total * trainer.steps_per_update * agents_per_step,
+                initial=done * trainer.steps_per_update * agents_per_step,
+                enabled=rc.progress,
+                unit="agent-steps",
+                keys=("return", "food", "stage"),
+            ) as bar,
+        ):
+            while done < total:
+                n = min(chunk, total - done)
+                t0 = time.perf_counter()
+                ts, metrics = run_chunk(ts, n)
+                jax.block_until_ready(ts)
+                seconds = time.perf_counter() - t0
+                done = int(ts.update)
+                means = _host_means(metrics)
+                check_finite(
+                    {k: v for k, v in means.items() if not k.startswith("episode/")},
+                    f"update {done}",
+                )
+                check_finite(
+                    {"actor": ts.actor_params, "critic": ts.critic_params}, f"update {done}"
+                )
+                rate = n * trainer.steps_per_update * agents_per_step / seconds
+                record = {
+                    "update": done,
+                    "env_steps": int(ts.env_steps),
+                    "agent_steps_per_s": rate,
+                    "seconds": seconds,
+                    **means,
+                }
+                if (rc.eval_every and done % rc.eval_every < n) or done >= total:
+                    record.update(
+                        evaluate_policy_now(
+                            setup, ts, rc.eval_episodes, rc.seed + 1, rc.eval_deterministic
+                        )
+                    )
+                log.write(record)
+                tb.scalars(done, {k: v for k, v in record.items() if k != "update"})
+                bar.update(
+                    done * trainer.steps_per_update * agents_per_step,
+                    {
+                        "rate": rate,
+                        "return": means.get("episode/return", float("nan")),
+                        "food": means.get("episode/food_delivered", float("nan")),
+                        "stage": means["stage"],
+                    },
+                )
+                if done % ckpt_every == 0 or done >= total:
+                    ckpt.save(done, ts, {"update": done, "env_steps": int(ts.env_steps)})
+    return run_dir
+
+
+# ------------------------------------------------------------------------------------------ loading
+def load_run(run: str | Path, step: int | None = None) -> tuple[Setup, TrainState]:
+    """The setup and the train state of a run's checkpoint (latest by default)."""
+    from stigmax.checkpoint import Checkpointer
+
+    run_dir = Path(run)
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise ValueError(f"{run_dir}: no {CONFIG_FILE}; not a stigmax run directory")
+    setup = build(yaml.safe_load((run_dir / CONFIG_FILE).read_text()))
+    template = jax.eval_shape(setup.trainer.init, jax.random.PRNGKey(0))
+    with Checkpointer(run_dir / CHECKPOINT_DIR) as ckpt:
+        ts, _ = ckpt.restore(template, step)
+    return setup, ts
+
+
+def load_policy(
+    run: str | Path,
+    env: MultiAgentEnv | None = None,
+    step: int | None = None,
+    deterministic: bool = True,
+) -> Any:
+    """A trained policy from a run directory, acting like the scripted baselines.
+
+    Args:
+        run: the run directory written by :func:`train` / ``stigmax train``.
+        env: the env to act in (default: the run's env). Its observation width must match.
+        step: checkpoint update to load (default: the latest).
+        deterministic: greedy actions (default) or samples from the policy.
+
+    Returns:
+        A :class:`stigmax.policies.learned.LearnedPolicy`.
+    """
+    from stigmax.policies.learned import LearnedPolicy
+
+    setup, ts = load_run(run, step)
+    env = setup.env if env is None else env
+    want = setup.env.observation_space().shape
+    if env.observation_space().shape != want:
+        raise ValueError(
+            f"policy from {run} expects observations of shape {want}, but {env.env_id} gives "
+            f"{env.observation_space().shape}"
+        )
+    return LearnedPolicy(env, setup.trainer.actor, ts.actor_params, deterministic)
+
+
+def is_run_dir(path: str | Path) -> bool:
+    """Whether ``path`` looks like a run directory (it holds a ``config.yaml``)."""
+    return (Path(path) / CONFIG_FILE).is_file()
+
+
+def parse_cli_overrides(pairs: Sequence[str] | None) -> dict[str, Any]:
+    """``["algo.lr=1e-3", ...]`` → ``{"algo.lr": 0.001}``, values parsed as YAML."""
+    from stigmax.cli import parse_overrides
+
+    return parse_overrides(list(pairs or []))

@@ -1,0 +1,368 @@
+"""The MAPPO trainer and its runner: done conventions, chunked replay, masking, learning, curriculum,
+exact resume, config errors, the NaN guard and load_policy."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+
+from stigmax.algos import curriculum as cur
+from stigmax.algos.mappo import MAPPO, make_config, make_train
+from stigmax.algos.ppo_core import chunk_sequences, chunk_start_carries
+from stigmax.core.registry import _REGISTRY, register
+from toy_envs import CueEnv
+
+TINY = dict(
+    num_envs=4,
+    rollout_len=10,
+    chunk_len=5,
+    epochs=2,
+    hidden=16,
+    layer_norm=False,
+    total_env_steps=4 * 10 * 4,
+)
+
+
+@pytest.fixture(scope="module")
+def cue_rollout():
+    """One rollout of 10 steps on 4-step episodes (resets fall inside chunks), agent 0 dead."""
+    env = CueEnv(num_agents=2, max_steps=4, dead_agents=1)
+    trainer = MAPPO(env, make_config(TINY))
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+
+    def roll(ts):
+        return trainer._rollout(ts, ts.key, trainer.stage_params(ts.curriculum.stage))
+
+    _runner, traj, _last_value, episodes = jax.jit(roll)(ts)
+    return trainer, ts, traj, episodes
+
+
+def _per_agent(x, trainer):
+    """(T, B) -> (T, E, N)."""
+    return np.asarray(x).reshape(x.shape[0], trainer.config.num_envs, trainer.num_agents)
+
+
+def test_hidden_state_resets_on_the_previous_steps_done(cue_rollout):
+    trainer, _, traj, episodes = cue_rollout
+    reset = _per_agent(traj.reset, trainer)
+    starts = np.zeros(10, bool)
+    starts[[0, 4, 8]] = True  # 4-step episodes from t = 0
+    assert np.all(reset == starts[:, None, None])
+    # resets[t] is exactly the episode_done of step t - 1 (True before the first step).
+    dones = np.asarray(episodes["dones"])  # (T, E)
+    np.testing.assert_array_equal(reset[1:, :, 0], dones[:-1])
+
+
+def test_gae_dones_are_terminations_and_truncations_are_separate(cue_rollout):
+    trainer, _, traj, _ = cue_rollout
+    term = _per_agent(traj.terminated, trainer)
+    trunc = _per_agent(traj.truncated, trainer)
+    ends = np.zeros(10, bool)
+    ends[[3, 7]] = True
+    # The live agent is never terminated; its episodes are cut by the time limit at t = 3, 7.
+    assert not term[:, :, 1].any()
+    np.testing.assert_array_equal(trunc[:, :, 1], np.broadcast_to(ends[:, None], (10, 4)))
+    # The dead agent is terminated on every step and never counted as truncated.
+    assert term[:, :, 0].all() and not trunc[:, :, 0].any()
+    # Truncated steps bootstrap from the critic's value of the pre-reset state; others carry 0.
+    final = _per_agent(traj.final_value, trainer)
+    assert np.all(final[~ends] == 0.0)
+    assert np.all(final[ends][:, 1] != 0.0)
+
+
+def test_dead_agents_are_masked(cue_rollout):
+    trainer, _, traj, _ = cue_rollout
+    alive = _per_agent(traj.alive, trainer)
+    assert not alive[:, :, 0].any() and alive[:, :, 1].all()
+    assert np.all(_per_agent(traj.reward, trainer)[:, :, 0] == 0.0)
+
+
+def test_chunks_replay_the_rollout_exactly(cue_rollout):
+    """Training chunks started from the stored hidden states, with the chunk's own resets, give the
+    log-probabilities and values recorded while acting: the reset convention holds end to end."""
+    trainer, ts, traj, _ = cue_rollout
+    data = {"obs": traj.obs, "gs": traj.critic_in, "reset": traj.reset, "action": traj.action}
+    chunks = chunk_sequences(data, trainer.config.chunk_len)
+    h_actor = chunk_start_carries(traj.actor_h, trainer.config.chunk_len)
+    h_critic = chunk_start_carries(traj.critic_h, trainer.config.chunk_len)
+    _, dist = trainer.actor.apply(ts.actor_params, h_actor, chunks["obs"], chunks["reset"])
+    _, values = trainer.critic.apply(ts.critic_params, h_critic, chunks["gs"], chunks["reset"])
+    want = chunk_sequences({"lp": traj.log_prob, "v": traj.value}, trainer.config.chunk_len)
+    np.testing.assert_allclose(dist.log_prob(chunks["action"]), want["lp"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(values, want["v"], rtol=1e-5, atol=1e-5)
+    # Without the resets the replay differs: the reset inside the chunks matters.
+    no_reset = jnp.zeros_like(chunks["reset"]).at[0].set(chunks["reset"][0])
+    _, dist2 = trainer.actor.apply(ts.actor_params, h_actor, chunks["obs"], no_reset)
+    assert not np.allclose(dist2.log_prob(chunks["action"]), want["lp"], atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------ learning
+LEARN = dict(
+    num_envs=16,
+    rollout_len=20,
+    chunk_len=10,
+    epochs=4,
+    hidden=32,
+    layer_norm=False,
+    actor_lr=3e-3,
+    critic_lr=3e-3,
+    ent_coef=0.0,
+    total_env_steps=16 * 20 * 120,
+)
+
+
+@pytest.mark.parametrize("recurrent", [True, False])
+def test_recurrent_mappo_learns_the_cue_memory_task(recurrent):
+    """Recalling a cue seen once needs memory: recurrent MAPPO gets near every step right within a
+    tiny budget, while a feed-forward policy cannot beat 1 + (L - 1) / 2 of L steps."""
+    env = CueEnv(num_agents=2, max_steps=5)
+    train = make_train({**LEARN, "recurrent": recurrent}, env)
+    _ts, metrics = jax.jit(train)(jax.random.PRNGKey(1))
+    hits = np.asarray(metrics["episode/hits"])  # per episode, both agents: at most 10
+    late = np.nanmean(hits[-10:]) / 10.0
+    early = np.nanmean(hits[:5]) / 10.0
+    assert early < 0.65  # chance is 0.5 (after the first step)
+    if recurrent:
+        assert late > 0.9, late
+    else:
+        assert 0.5 < late < 0.66, late  # learns the first step only
+
+
+# ------------------------------------------------------------------------------------------ curriculum
+def test_curriculum_ring_buffer_window_and_promotion():
+    env = CueEnv()
+    tables = cur.compile_curriculum(
+        cur.Curriculum(
+            stages=(
+                cur.Stage("a", {"max_steps": 3}, metric="hits", threshold=2.0),
+                cur.Stage("b", {"max_steps": 4}, budget=100),
+                cur.Stage("c", {}),
+            ),
+            window=3,
+        ),
+        env,
+        ("hits", "return"),
+    )
+    np.testing.assert_array_equal(tables.params.max_steps, [3, 4, 5])
+    s = cur.init_curriculum_state(tables)
+    recs = jnp.array([[1.0, 0], [5.0, 0], [3.0, 0], [9.0, 0]])
+    s = cur.record_episodes(s, recs[:2], jnp.array([True, False]))
+    assert int(s.count) == 1 and float(cur.windowed_mean(s, jnp.int32(0))) == 1.0
+    assert not bool(cur.should_promote(s, tables))  # window not full yet
+    s = cur.record_episodes(s, recs, jnp.array([False, True, True, True]))
+    # The ring buffer keeps the last 3 finished episodes: 5, 3, 9 (the 1 was overwritten).
+    assert int(s.count) == 3
+    np.testing.assert_allclose(float(cur.windowed_mean(s, jnp.int32(0))), (5 + 3 + 9) / 3)
+    assert bool(cur.should_promote(s, tables))
+    s = cur.advance(s, jnp.bool_(True))
+    assert int(s.stage) == 1 and int(s.count) == 0
+    assert not bool(cur.should_promote(s, tables))
+    s = s.replace(stage_steps=jnp.int32(100))
+    assert bool(cur.should_promote(s, tables))  # budget
+    s = cur.advance(s, jnp.bool_(True)).replace(stage_steps=jnp.int32(10**6))
+    assert int(s.stage) == 2 and not bool(cur.should_promote(s, tables))  # last stage stays
+
+
+def test_curriculum_promotes_inside_the_jitted_trainer():
+    env = CueEnv(num_agents=2, max_steps=5)
+    curriculum = cur.Curriculum(
+        stages=(
+            cur.Stage("short", {"max_steps": 2}, budget=4 * 10 * 2),
+            cur.Stage("long", {"max_steps": 5}),
+        ),
+        window=2,
+    )
+    train = make_train({**TINY, "total_env_steps": 4 * 10 * 4}, env, curriculum)
+    ts, metrics = jax.jit(train)(jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(metrics["stage"]), [0, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(metrics["promoted"]), [0, 1, 0, 0])
+    # Stage 0 ran 2-step episodes (5 per env per rollout), stage 1 the 5-step ones.
+    np.testing.assert_array_equal(np.asarray(metrics["episodes"]), [20, 20, 8, 8])
+    assert int(ts.curriculum.stage) == 1
+
+
+def test_curriculum_config_errors_name_the_stage_and_key():
+    env = CueEnv()
+    with pytest.raises(ValueError, match=r"stage 0 \('x'\).*unknown key 'max_step'"):
+        cur.compile_curriculum(
+            cur.Curriculum((cur.Stage("x", {"max_step": 3}),)), env, ("hits", "return")
+        )
+    with pytest.raises(ValueError, match="unknown metric 'food'; allowed: hits, return"):
+        cur.compile_curriculum(
+            cur.Curriculum((cur.Stage("x", metric="food", threshold=1.0),)), env, ("hits", "return")
+        )
+    with pytest.raises(ValueError, match="'metric' and 'threshold' go together"):
+        cur.Stage("x", metric="hits")
+    with pytest.raises(ValueError, match="unknown key 'stage'"):
+        cur.Curriculum.from_dict({"stage": []})
+
+
+def test_foraging_curriculum_preset_has_17_stages_in_3_phases():
+    from stigmax.train import build, load_config
+
+    setup = build(load_config(Path(__file__).parents[1] / "configs/train/foraging_curriculum.yaml"))
+    names = setup.trainer.tables.stage_names
+    assert len(names) == 17
+    assert [sum(n.startswith(f"p{i}-") for n in names) for i in (1, 2, 3)] == [6, 5, 6]
+    active = np.asarray(setup.trainer.tables.params.num_active_agents)
+    assert np.all(active[:6] == 1) and np.all(np.diff(active[:-1]) >= 0)
+    assert active[-2] == 16 and active[-1] == 0  # the last stage is the default scenario (0 = all)
+
+
+# ------------------------------------------------------------------------------------------ config
+def test_config_errors_are_clear():
+    from stigmax.train import apply_overrides, build, default_config
+
+    base = default_config()
+    with pytest.raises(ValueError, match=r"unknown key 'algos'.*Did you mean 'algo'"):
+        apply_overrides(base, {"algos.epochs": 3})
+    with pytest.raises(ValueError, match=r"mappo: unknown key 'epoch'.*Did you mean 'epochs'"):
+        build(apply_overrides(base, {"algo.epoch": 3}))
+    with pytest.raises(ValueError, match=r"'clip_eps' = 2\.0 is out of range"):
+        build(apply_overrides(base, {"algo.clip_eps": 2.0}))
+    with pytest.raises(ValueError, match="'rollout_len' = 15 must be a multiple of 'chunk_len'"):
+        make_config({"rollout_len": 15, "chunk_len": 10})
+    with pytest.raises(ValueError, match="foraging-v0: unknown key 'num_agent'"):
+        build(apply_overrides(base, {"env_config.num_agent": 3}))
+    with pytest.raises(ValueError, match="run: 'log_every' must be an integer"):
+        build(apply_overrides(base, {"run.log_every": "often"}))
+
+
+# ------------------------------------------------------------------------------------------ runner
+@pytest.fixture(scope="module")
+def cue_registered():
+    if "cuetest-v0" not in _REGISTRY:
+        register("cuetest-v0", CueEnv, "trainer test task")
+    yield "cuetest-v0"
+
+
+def _runner_config(**algo):
+    return {
+        "env": "cuetest-v0",
+        "env_config": {"num_agents": 2, "max_steps": 4},
+        "algo": {**TINY, "total_env_steps": 4 * 10 * 6, **algo},
+        "run": {
+            "log_every": 2,
+            "eval_every": 2,
+            "eval_episodes": 2,
+            "checkpoint_every": 2,
+            "progress": False,
+        },
+    }
+
+
+def test_resume_continues_exactly(cue_registered, tmp_path):
+    from stigmax.runlog import MetricsLog
+    from stigmax.train import load_run, train
+
+    straight = train(_runner_config(), out=tmp_path / "straight")
+    half = train(_runner_config(), out=tmp_path / "half", max_updates=2)
+    assert load_run(half)[1].update == 2
+    train(None, resume=half)
+    _, a = load_run(straight)
+    _, b = load_run(half)
+    assert int(a.update) == int(b.update) == 6
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The run directory holds everything; the metrics log of the resumed run has no duplicate lines.
+    for name in ("config.yaml", "metrics.jsonl", "tb", "checkpoints"):
+        assert (half / name).exists(), name
+    updates = [r["update"] for r in MetricsLog.read(half / "metrics.jsonl")]
+    assert updates == [2, 4, 6]
+    assert all("eval/hits" in r for r in MetricsLog.read(half / "metrics.jsonl"))
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(_runner_config(), out=half)
+    with pytest.raises(ValueError, match="takes no overrides"):
+        train(None, {"algo.epochs": 3}, resume=half)
+
+
+def test_nan_guard_stops_before_writing_a_checkpoint(cue_registered, tmp_path):
+    from stigmax.runlog import NonFiniteError
+    from stigmax.train import train
+
+    config = _runner_config()
+    config["env_config"]["nan_reward"] = True
+    with pytest.raises(NonFiniteError, match=r"update 2: .* is nan"):
+        train(config, out=tmp_path / "nan")
+    assert not any((tmp_path / "nan" / "checkpoints").glob("[0-9]*"))
+
+
+def test_load_policy_acts_like_a_scripted_policy(cue_registered, tmp_path):
+    import stigmax
+    from stigmax.policies import make_policy
+    from stigmax.rollout import evaluate
+    from stigmax.train import train
+
+    run = train(_runner_config(), out=tmp_path / "run", max_updates=2)
+    policy = stigmax.load_policy(run)
+    env = policy.env
+    carry = policy.init_carry(env.num_agents)
+    obs, _ = env.reset(jax.random.PRNGKey(0))
+    actions, carry = policy.act(jax.random.PRNGKey(1), obs, carry)
+    assert actions.shape == (2,) and carry.shape == (2, 16)
+    # Evaluation treats it like any policy; make_policy accepts the run directory too.
+    metrics = evaluate(env, make_policy(str(run), env), jax.random.PRNGKey(2), 3)
+    assert metrics["hits"].shape == (3,)
+    with pytest.raises(ValueError, match="expects observations of shape"):
+        stigmax.load_policy(run, env=stigmax.make("foraging-v0"))
+
+
+# ------------------------------------------------------------------------------------------ devices
+SHARD_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from toy_envs import CueEnv
+    from stigmax.algos.mappo import make_train
+    assert len(jax.devices()) == 2, jax.devices()
+    env = CueEnv(num_agents=2, max_steps=4)
+    cfg = {cfg!r}
+    out = {{}}
+    for shard in (True, False):
+        train = make_train({{**cfg, "shard": shard}}, env)
+        ts, _ = jax.jit(train)(jax.random.PRNGKey(3))
+        out[shard] = ts
+    devices = len(out[True].runner.obs.sharding.device_set)
+    diff = max(
+        float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+        for a, b in zip(jax.tree_util.tree_leaves(out[True].actor_params),
+                        jax.tree_util.tree_leaves(out[False].actor_params))
+    )
+    print(json.dumps({{"devices": devices, "max_diff": diff}}))
+    """
+)
+
+
+def test_sharded_training_on_two_cpu_devices_matches_one_device():
+    script = SHARD_SCRIPT.format(tests=str(Path(__file__).parent), cfg=TINY)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["devices"] == 2
+    assert result["max_diff"] < 1e-4, result
+
+
+def test_train_config_presets_validate():
+    from stigmax.train import build, load_config
+
+    root = Path(__file__).parents[1] / "configs" / "train"
+    presets = sorted(root.glob("*.yaml"))
+    assert {p.stem for p in presets} >= {"foraging", "foraging_ippo", "foraging_curriculum"}
+    for path in presets:
+        setup = build(load_config(path))
+        assert yaml.safe_load(yaml.safe_dump(setup.config)) == setup.config
+    assert build(load_config(root / "foraging_ippo.yaml")).trainer.config.critic == "local"
