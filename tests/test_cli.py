@@ -50,17 +50,37 @@ def test_parse_overrides_types() -> None:
         parse_overrides(["novalue"])
 
 
-def test_demo_writes_summary_metrics_and_video(tmp_path: Path) -> None:
-    assert main(["demo", "--out", str(tmp_path), "--episodes", "2", *TINY]) == 0
+DEMO_TINY = [
+    "--set", "env_config.num_agents=4",
+    "--set", "env_config.max_steps=12",
+    "--set", "algo.num_envs=2",
+    "--set", "algo.rollout_len=10",
+    "--set", "algo.total_env_steps=40",
+    "--set", "algo.hidden=8",
+    "--set", "run.log_every=2",
+    "--set", "run.eval_episodes=1",
+    "--set", "run.progress=false",
+]  # fmt: skip
+
+
+def test_demo_trains_compares_and_writes_summary_metrics_and_video(tmp_path: Path) -> None:
+    config = str(Path(__file__).parents[1] / "configs/train/foraging.yaml")
+    argv = ["demo", "--config", config, "--out", str(tmp_path), "--episodes", "2"]
+    assert main([*argv, *DEMO_TINY]) == 0
     summary = (tmp_path / "summary.md").read_text()
-    assert "| rules | pheromone |" in summary and "| random | no-pheromone |" in summary
-    assert (tmp_path / "foraging_rules.mp4").stat().st_size > 0
+    assert "| learned (greedy) |" in summary and "| rules, no pheromone |" in summary
+    assert "Welch p" in summary
+    assert (tmp_path / "foraging_learned.mp4").stat().st_size > 0
+    assert (tmp_path / "train" / "config.yaml").is_file()
     assert set(json.loads((tmp_path / "metrics.json").read_text())) == {
-        "rules/pheromone",
-        "rules/no-pheromone",
-        "random/pheromone",
-        "random/no-pheromone",
+        "learned (greedy)",
+        "learned (sampled)",
+        "rules + pheromone",
+        "rules, no pheromone",
+        "random",
     }
+    # A second demo reuses the finished run; new overrides for it are refused clearly.
+    assert main([*argv, "--set", "algo.epochs=2"]) == 2
 
 
 def test_bench_sim_tiny(tmp_path: Path) -> None:

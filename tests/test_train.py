@@ -315,6 +315,14 @@ def test_load_policy_acts_like_a_scripted_policy(cue_registered, tmp_path):
     assert metrics["hits"].shape == (3,)
     with pytest.raises(ValueError, match="expects observations of shape"):
         stigmax.load_policy(run, env=stigmax.make("foraging-v0"))
+    # `stigmax run` rolls the trained swarm out like any named policy.
+    from stigmax.cli import main
+
+    out = tmp_path / "eval"
+    argv = ["run", "cuetest-v0", "--policy", str(run), "--episodes", "2", "--out", str(out)]
+    assert main([*argv, "--set", "max_steps=4"]) == 0
+    (result,) = json.loads((out / "metrics.json").read_text()).values()
+    assert len(result["episodes"]["hits"]) == 2
 
 
 # ------------------------------------------------------------------------------------------ devices

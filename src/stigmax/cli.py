@@ -204,51 +204,78 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The main job on defaults: scripted swarms on foraging-v0, metrics summary and a video."""
-    import stigmax
+    """The main job on defaults: train a foraging swarm, compare it with the baselines, report, video.
+
+    Training goes to ``OUT/train`` (a normal run directory); running the demo again reuses or resumes
+    that run instead of starting over.
+    """
+    from stigmax.evaluation import comparison_table, evaluate_entries
     from stigmax.policies import make_policy
+    from stigmax.policies.learned import LearnedPolicy
+    from stigmax.train import is_run_dir, load_run, train
 
     out = Path(args.out)
-    env_id = "foraging-v0"
-    print(f"stigmax demo: {env_id}, {args.episodes} episodes per condition, seed {args.seed}")
-    conditions = {
-        "pheromone": {"pheromone_enabled": True},
-        "no-pheromone": {"pheromone_enabled": False},
-    }
+    run_dir = out / "train"
     overrides = parse_overrides(args.set)
-    results = evaluate_policies(
-        env_id, ["rules", "random"], args.episodes, args.seed, overrides, conditions
+    if is_run_dir(run_dir):
+        if overrides:
+            raise ValueError(
+                f"{run_dir} already holds the demo's training run; --set applies only to a new "
+                f"run: remove {run_dir} or choose another --out"
+            )
+        print(f"stigmax demo: continuing the training run in {run_dir}")
+        train(None, resume=run_dir)
+    else:
+        print(f"stigmax demo: training {args.config} into {run_dir}")
+        train(args.config, overrides, out=run_dir)
+    setup, ts = load_run(run_dir)
+    env, actor = setup.env, setup.trainer.actor
+    params = env.default_params
+    learned = LearnedPolicy(env, actor, ts.actor_params, deterministic=True)
+    rules = make_policy("rules", env)
+    entries = {
+        "learned (greedy)": (learned, params),
+        "learned (sampled)": (LearnedPolicy(env, actor, ts.actor_params, False), params),
+        "rules + pheromone": (rules, params),
+        "rules, no pheromone": (rules, env.replace_params(pheromone_enabled=False)),
+        "random": (make_policy("random", env), params),
+    }
+    import jax
+
+    print(
+        f"evaluating {len(entries)} swarms on the same {args.episodes} episodes (seed {args.seed})"
     )
-    atomic_write_text(out / "metrics.json", json.dumps(results, indent=2))
+    results = evaluate_entries(env, entries, jax.random.PRNGKey(args.seed), args.episodes)
+    payload = {
+        label: {
+            "episodes": {k: v.tolist() for k, v in metrics.items()},
+            "summary": {k: summarize(v) for k, v in metrics.items()},
+        }
+        for label, metrics in results.items()
+    }
+    atomic_write_text(out / "metrics.json", json.dumps(payload, indent=2))
     lines = [
-        f"# stigmax demo: {env_id}",
+        f"# stigmax demo: {setup.config['env']}",
         "",
-        f"{args.episodes} episodes per condition (the same episode keys for every row), default",
-        "parameters; team totals per episode, mean with a t-based 95% confidence interval.",
+        f"Recurrent MAPPO trained for {int(ts.update)} updates ({int(ts.env_steps):,} environment",
+        f"steps, run `{run_dir}`), then every swarm played the same {args.episodes} episodes",
+        "(team totals per episode; mean with a t-based 95% confidence interval; Welch's t-test",
+        "against the greedy learned swarm).",
         "",
-        "| policy | condition | food delivered | pickups | deliveries/pickup | coverage | collisions |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        comparison_table(results, "food_delivered", reference="learned (greedy)"),
+        "",
+        "| swarm | pickups | deliveries/pickup | coverage | collisions |",
+        "|---|---:|---:|---:|---:|",
     ]
-    for r in results.values():
-        s = r["summary"]
-
-        def cell(k: str, s: dict = s) -> str:
-            return f"{s[k]['mean']:.2f} [{s[k]['ci95_low']:.2f}, {s[k]['ci95_high']:.2f}]"
-
+    for label, m in results.items():
         lines.append(
-            f"| {r['policy']} | {r['condition']} | {cell('food_delivered')} | {cell('pickups')} | "
-            f"{s['deliveries_per_pickup']['mean']:.2f} | {s['coverage']['mean']:.2f} | "
-            f"{s['collisions']['mean']:.1f} |"
+            f"| {label} | {m['pickups'].mean():.1f} | {m['deliveries_per_pickup'].mean():.2f} | "
+            f"{m['coverage'].mean():.2f} | {m['collisions'].mean():.1f} |"
         )
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
-    env = stigmax.make(env_id, **overrides)
+    print("\n".join(lines[7:]))
     video = record_video(
-        env,
-        make_policy("rules", env),
-        args.seed,
-        out / "foraging_rules.mp4",
-        int(env.default_params.max_steps),
-        fps=25,
+        env, learned, args.seed, out / "foraging_learned.mp4", int(params.max_steps), fps=25
     )
     print(f"summary: {out / 'summary.md'}\nmetrics: {out / 'metrics.json'}\nvideo:   {video}")
     return 0
@@ -304,10 +331,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="benchmarks/results/sim.json")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("demo", help="the main job on defaults")
+    p = sub.add_parser("demo", help="the main job: train, compare with the baselines, report")
+    p.add_argument("--config", default="configs/train/foraging.yaml", help="train config")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--episodes", type=int, default=32)
-    _add_rollout_args(p, env_id=False)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    p.add_argument(
+        "--set", action="append", metavar="SECTION.KEY=VALUE", help="train-config override"
+    )
     p.set_defaults(func=cmd_demo)
     return parser
 

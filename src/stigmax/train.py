@@ -176,20 +176,26 @@ def _host_means(metrics: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
-def evaluate_policy_now(
-    setup: Setup, ts: TrainState, episodes: int, seed: int, deterministic: bool
-) -> dict[str, float]:
-    """Greedy (or sampled) evaluation of the current actor on the curriculum's last stage."""
+def make_policy_evaluator(setup: Setup, episodes: int, deterministic: bool) -> Any:
+    """``fn(actor_params, key) -> metrics``: the actor on the curriculum's last stage, compiled once.
+
+    The actor parameters are a traced argument, so evaluating every ``eval_every`` updates reuses one
+    compiled program instead of compiling the rollout again for each new set of weights.
+    """
     from stigmax.policies.learned import LearnedPolicy
     from stigmax.rollout import make_evaluate
 
     trainer = setup.trainer
-    policy = LearnedPolicy(setup.env, trainer.actor, ts.actor_params, deterministic)
     last = jnp.asarray(trainer.tables.num_stages - 1, jnp.int32)
-    params = jax.tree_util.tree_map(np.asarray, trainer.stage_params(last))
-    evaluate = make_evaluate(setup.env, policy, episodes, int(params.max_steps))
-    metrics = jax.device_get(evaluate(jax.random.PRNGKey(seed), params))
-    return {f"eval/{k}": float(np.mean(v)) for k, v in metrics.items()}
+    env_params = jax.tree_util.tree_map(np.asarray, trainer.stage_params(last))
+    horizon = int(env_params.max_steps)
+
+    @jax.jit
+    def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
+        policy = LearnedPolicy(setup.env, trainer.actor, actor_params, deterministic)
+        return make_evaluate(setup.env, policy, episodes, horizon)(key, env_params)
+
+    return evaluate
 
 
 def _check_no_resume_overrides(overrides: Mapping[str, Any]) -> None:
@@ -255,6 +261,7 @@ def train(
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / CONFIG_FILE, yaml.safe_dump(setup.config, sort_keys=False))
 
+    evaluate = make_policy_evaluator(setup, rc.eval_episodes, rc.eval_deterministic)
     chunk = rc.log_every
     ckpt_every = -(-rc.checkpoint_every // chunk) * chunk
     total = trainer.num_updates if max_updates is None else min(max_updates, trainer.num_updates)
@@ -308,11 +315,10 @@ def train(
                     **means,
                 }
                 if (rc.eval_every and done % rc.eval_every < n) or done >= total:
-                    record.update(
-                        evaluate_policy_now(
-                            setup, ts, rc.eval_episodes, rc.seed + 1, rc.eval_deterministic
-                        )
+                    scores = jax.device_get(
+                        evaluate(ts.actor_params, jax.random.PRNGKey(rc.seed + 1))
                     )
+                    record.update({f"eval/{k}": float(np.mean(v)) for k, v in scores.items()})
                 log.write(record)
                 tb.scalars(done, {k: v for k, v in record.items() if k != "update"})
                 bar.update(
