@@ -48,6 +48,11 @@ def main() -> None:
     enable_compilation_cache()
 
     setup = build(load_config(args.config, parse_overrides(args.set)))
+    if len(setup.phases) > 1:
+        raise SystemExit(
+            "bench_learning.py vmaps one compiled trainer over seeds, so it takes single-phase "
+            "presets; train a multi-phase curriculum with `stigmax train` and evaluate the run"
+        )
     trainer, env = setup.trainer, setup.env
     chunk = setup.run.log_every
     keys = jax.random.split(jax.random.PRNGKey(setup.run.seed), args.seeds)

@@ -100,3 +100,16 @@ def test_view_runs_headless(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_bench_rejects_malformed_grid(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "sim", "--grid", "32by64"]) == 2
     assert "AGENTSxENVS" in capsys.readouterr().err
+
+
+def test_train_rejects_bad_config_with_a_clear_message(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = str(Path(__file__).parents[1] / "configs/train/foraging.yaml")
+    assert main(["train", config, "--set", "algo.epoch=3", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "mappo: unknown key 'epoch'" in err and "Did you mean 'epochs'" in err
+    assert main(["train", str(tmp_path / "missing.yaml")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="give a CONFIG file or --resume RUN"):
+        main(["train"])

@@ -211,12 +211,30 @@ def test_foraging_curriculum_preset_has_17_stages_in_3_phases():
     from stigmax.train import build, load_config
 
     setup = build(load_config(Path(__file__).parents[1] / "configs/train/foraging_curriculum.yaml"))
-    names = setup.trainer.tables.stage_names
+    names = [n for p in setup.phases for n in p.trainer.tables.stage_names]
     assert len(names) == 17
     assert [sum(n.startswith(f"p{i}-") for n in names) for i in (1, 2, 3)] == [6, 5, 6]
-    active = np.asarray(setup.trainer.tables.params.num_active_agents)
-    assert np.all(active[:6] == 1) and np.all(np.diff(active[:-1]) >= 0)
-    assert active[-2] == 16 and active[-1] == 0  # the last stage is the default scenario (0 = all)
+    assert [p.env.num_agents for p in setup.phases] == [1, 8, 16]
+    small = np.asarray(setup.phases[1].trainer.tables.params.num_active_agents)
+    assert np.all(np.diff(small) >= 0) and small[0] == 2 and small[-1] == 8
+    # The last stage is the default scenario: what evaluation and load_policy target.
+    last = setup.phases[-1].trainer.tables
+    assert last.stage_names[-1] == "p3-target"
+    assert int(last.params.num_active_agents[-1]) == 0 and setup.env.num_agents == 16
+
+
+def test_split_phases_groups_stages_by_static_settings():
+    stages = (
+        cur.Stage("a", env_config={"num_agents": 1}, num_envs=8),
+        cur.Stage("b", {"max_steps": 3}, env_config={"num_agents": 1}, num_envs=8),
+        cur.Stage("c"),
+        cur.Stage("d", {"max_steps": 4}),
+    )
+    phases = cur.split_phases(cur.Curriculum(stages, window=3))
+    assert [[s.name for s in p.stages] for p in phases] == [["a", "b"], ["c", "d"]]
+    assert all(p.window == 3 for p in phases)
+    with pytest.raises(ValueError, match="several phases"):
+        MAPPO(CueEnv(), make_config(TINY), cur.Curriculum(stages))
 
 
 # ------------------------------------------------------------------------------------------ config
@@ -261,25 +279,42 @@ def _runner_config(**algo):
     }
 
 
-def test_resume_continues_exactly(cue_registered, tmp_path):
+def _two_phase_config():
+    """Phase A: 8 one-agent arenas for 4 updates (its budget); phase B: 4 two-agent arenas."""
+    config = _runner_config()
+    config["algo"]["total_env_steps"] = 4 * 8 * 10 + 2 * 4 * 10  # 6 updates in all
+    config["curriculum"] = {
+        "window": 2,
+        "stages": [
+            {"name": "A", "env_config": {"num_agents": 1}, "num_envs": 8, "budget": 4 * 8 * 10},
+            {"name": "B", "params": {"max_steps": 5}},
+        ],
+    }
+    return config
+
+
+def test_resume_continues_exactly_across_a_phase_switch(cue_registered, tmp_path):
     from stigmax.runlog import MetricsLog
     from stigmax.train import load_run, train
 
-    straight = train(_runner_config(), out=tmp_path / "straight")
-    half = train(_runner_config(), out=tmp_path / "half", max_updates=2)
+    straight = train(_two_phase_config(), out=tmp_path / "straight")
+    half = train(_two_phase_config(), out=tmp_path / "half", max_updates=2)
     assert load_run(half)[1].update == 2
-    train(None, resume=half)
+    train(None, resume=half)  # switches phase at update 4, after the resume
     _, a = load_run(straight)
-    _, b = load_run(half)
-    assert int(a.update) == int(b.update) == 6
+    setup, b = load_run(half)
+    assert int(a.update) == int(b.update) == 6 and int(b.env_steps) == 400
+    assert b.runner.obs.shape[:2] == (4, 2)  # phase B's arenas
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    # The run directory holds everything; the metrics log of the resumed run has no duplicate lines.
+    # The run directory holds everything; the resumed run's metrics log has no duplicate lines.
     for name in ("config.yaml", "metrics.jsonl", "tb", "checkpoints"):
         assert (half / name).exists(), name
-    updates = [r["update"] for r in MetricsLog.read(half / "metrics.jsonl")]
-    assert updates == [2, 4, 6]
-    assert all("eval/hits" in r for r in MetricsLog.read(half / "metrics.jsonl"))
+    records = MetricsLog.read(half / "metrics.jsonl")
+    assert [r["update"] for r in records] == [2, 4, 6]
+    assert [r["phase"] for r in records] == [0, 0, 1]
+    assert all("eval/hits" in r for r in records)
+    assert [p.env.num_agents for p in setup.phases] == [1, 2]
     with pytest.raises(ValueError, match="already holds a run"):
         train(_runner_config(), out=half)
     with pytest.raises(ValueError, match="takes no overrides"):

@@ -3,16 +3,20 @@
 # swarm learns to share the work and lay trails. Phase 3: the full swarm with many resources and
 # obstacles, ending on the default scenario (the evaluation target).
 #
-# All stages use the same 16 agent slots (num_active_agents switches the others off), so every stage runs
-# in one compiled program. A stage promotes when the mean food delivered over the last `window` finished
-# episodes reaches its threshold, or after its budget of environment steps, whichever comes first.
+# Each phase has its own static settings (env_config: agent slots; num_envs: parallel arenas) and is
+# compiled once; within a phase the stages change traced params only (active agents, food distance,
+# obstacles, episode length). Phase 1 runs 128 one-agent arenas, so a single learner gets 128 agents'
+# worth of experience per step instead of idling 15 of 16 slots. A stage promotes when the mean food
+# delivered over the last `window` finished episodes reaches its threshold, or after its budget of
+# environment steps (summed over arenas), whichever comes first; the last stage of a phase moves on to
+# the next phase the same way. Parameters and optimiser state carry over everywhere.
 env: foraging-v0
 env_config: {}
 algo:
   num_envs: 32
   rollout_len: 40
   chunk_len: 10
-  total_env_steps: 1536000   # 1200 updates
+  total_env_steps: 1536000   # summed over phases
   epochs: 4
   num_minibatches: 1
   actor_lr: 0.0005
@@ -27,107 +31,129 @@ algo:
 curriculum:
   window: 32
   stages:
-    # ---- Phase 1: a single agent -------------------------------------------------------------------
+    # ---- Phase 1: a single agent (128 one-agent arenas) ------------------------------------------
     - name: p1-pickup-near
-      params: {num_active_agents: 1, num_active_sources: 1, food_min_distance: 3.0,
-               num_circle_obstacles: 0, num_rect_obstacles: 0, max_steps: 200}
+      env_config: {num_agents: 1}
+      num_envs: 128
+      params: {num_active_sources: 1, food_min_distance: 3.0, num_circle_obstacles: 0, num_rect_obstacles: 0,
+        max_steps: 200}
       metric: food_delivered
-      threshold: 4.0
-      budget: 64000
+      threshold: 2.0
+      budget: 51200
     - name: p1-deliver-mid
-      params: {num_active_agents: 1, num_active_sources: 1, food_min_distance: 5.0,
-               num_circle_obstacles: 0, num_rect_obstacles: 0, max_steps: 250}
+      env_config: {num_agents: 1}
+      num_envs: 128
+      params: {num_active_sources: 1, food_min_distance: 5.0, num_circle_obstacles: 0, num_rect_obstacles: 0,
+        max_steps: 250}
       metric: food_delivered
-      threshold: 3.0
-      budget: 64000
+      threshold: 2.0
+      budget: 51200
     - name: p1-deliver-far
-      params: {num_active_agents: 1, num_active_sources: 1, food_min_distance: 7.0,
-               num_circle_obstacles: 0, num_rect_obstacles: 0, max_steps: 300}
+      env_config: {num_agents: 1}
+      num_envs: 128
+      params: {num_active_sources: 1, food_min_distance: 7.0, num_circle_obstacles: 0, num_rect_obstacles: 0,
+        max_steps: 300}
       metric: food_delivered
-      threshold: 3.0
-      budget: 64000
+      threshold: 2.0
+      budget: 51200
     - name: p1-two-sources
-      params: {num_active_agents: 1, num_active_sources: 2, food_min_distance: 7.0,
-               num_circle_obstacles: 0, num_rect_obstacles: 0, max_steps: 300}
+      env_config: {num_agents: 1}
+      num_envs: 128
+      params: {num_active_sources: 2, food_min_distance: 7.0, num_circle_obstacles: 0, num_rect_obstacles: 0,
+        max_steps: 300}
       metric: food_delivered
-      threshold: 3.0
-      budget: 64000
+      threshold: 2.0
+      budget: 51200
     - name: p1-one-obstacle
-      params: {num_active_agents: 1, num_active_sources: 2, food_min_distance: 7.0,
-               num_circle_obstacles: 1, num_rect_obstacles: 0, max_steps: 300}
+      env_config: {num_agents: 1}
+      num_envs: 128
+      params: {num_active_sources: 2, food_min_distance: 7.0, num_circle_obstacles: 1, num_rect_obstacles: 0,
+        max_steps: 300}
       metric: food_delivered
-      threshold: 3.0
-      budget: 64000
+      threshold: 2.0
+      budget: 51200
     - name: p1-obstacles
-      params: {num_active_agents: 1, num_active_sources: 3, food_min_distance: 7.0,
-               num_circle_obstacles: 3, num_rect_obstacles: 1, max_steps: 300}
+      env_config: {num_agents: 1}
+      num_envs: 128
+      params: {num_active_sources: 3, food_min_distance: 7.0, num_circle_obstacles: 3, num_rect_obstacles: 1,
+        max_steps: 300}
       metric: food_delivered
-      threshold: 3.0
-      budget: 64000
-    # ---- Phase 2: a small swarm --------------------------------------------------------------------
+      threshold: 2.0
+      budget: 51200
+    # ---- Phase 2: a small swarm (8 slots, 2 to 8 active; 64 arenas) ----------------------------
     - name: p2-pair
-      params: {num_active_agents: 2, num_active_sources: 1, food_min_distance: 7.0,
-               num_circle_obstacles: 0, num_rect_obstacles: 0, max_steps: 400}
+      env_config: {num_agents: 8}
+      num_envs: 64
+      params: {num_active_agents: 2, num_active_sources: 1, food_min_distance: 7.0, num_circle_obstacles: 0,
+        num_rect_obstacles: 0, max_steps: 400}
       metric: food_delivered
-      threshold: 8.0
-      budget: 64000
+      threshold: 6.0
+      budget: 51200
     - name: p2-four-one-source
-      params: {num_active_agents: 4, num_active_sources: 1, food_min_distance: 7.0,
-               num_circle_obstacles: 1, num_rect_obstacles: 0, max_steps: 400}
+      env_config: {num_agents: 8}
+      num_envs: 64
+      params: {num_active_agents: 4, num_active_sources: 1, food_min_distance: 7.0, num_circle_obstacles: 1,
+        num_rect_obstacles: 0, max_steps: 400}
+      metric: food_delivered
+      threshold: 10.0
+      budget: 51200
+    - name: p2-four-two-sources
+      env_config: {num_agents: 8}
+      num_envs: 64
+      params: {num_active_agents: 4, num_active_sources: 2, food_min_distance: 7.0, num_circle_obstacles: 2,
+        num_rect_obstacles: 0, max_steps: 400}
       metric: food_delivered
       threshold: 12.0
-      budget: 64000
-    - name: p2-four-two-sources
-      params: {num_active_agents: 4, num_active_sources: 2, food_min_distance: 7.0,
-               num_circle_obstacles: 2, num_rect_obstacles: 0, max_steps: 400}
-      metric: food_delivered
-      threshold: 14.0
-      budget: 64000
+      budget: 51200
     - name: p2-six-obstacles
-      params: {num_active_agents: 6, num_active_sources: 2, food_min_distance: 7.0,
-               num_circle_obstacles: 3, num_rect_obstacles: 1, max_steps: 450}
+      env_config: {num_agents: 8}
+      num_envs: 64
+      params: {num_active_agents: 6, num_active_sources: 2, food_min_distance: 7.0, num_circle_obstacles: 3,
+        num_rect_obstacles: 1, max_steps: 450}
       metric: food_delivered
-      threshold: 18.0
-      budget: 64000
+      threshold: 16.0
+      budget: 51200
     - name: p2-eight-three-sources
-      params: {num_active_agents: 8, num_active_sources: 3, food_min_distance: 7.0,
-               num_circle_obstacles: 3, num_rect_obstacles: 1, max_steps: 500}
+      env_config: {num_agents: 8}
+      num_envs: 64
+      params: {num_active_agents: 8, num_active_sources: 3, food_min_distance: 7.0, num_circle_obstacles: 3,
+        num_rect_obstacles: 1, max_steps: 500}
       metric: food_delivered
-      threshold: 25.0
-      budget: 96000
-    # ---- Phase 3: the full swarm -------------------------------------------------------------------
+      threshold: 22.0
+      budget: 51200
+    # ---- Phase 3: the full swarm (16 agents, 32 arenas), ending on the default scenario ---------
     - name: p3-twelve
-      params: {num_active_agents: 12, num_active_sources: 3, food_min_distance: 7.0,
-               num_circle_obstacles: 3, num_rect_obstacles: 1, max_steps: 500}
+      params: {num_active_agents: 12, num_active_sources: 3, food_min_distance: 7.0, num_circle_obstacles: 3,
+        num_rect_obstacles: 1, max_steps: 500}
       metric: food_delivered
       threshold: 35.0
-      budget: 96000
+      budget: 128000
     - name: p3-sixteen
-      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 7.0,
-               num_circle_obstacles: 3, num_rect_obstacles: 1, max_steps: 500}
+      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 7.0, num_circle_obstacles: 3,
+        num_rect_obstacles: 1, max_steps: 500}
       metric: food_delivered
-      threshold: 42.0
+      threshold: 45.0
       budget: 128000
     - name: p3-far-food
-      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 8.0,
-               num_circle_obstacles: 4, num_rect_obstacles: 1, max_steps: 500}
+      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 8.0, num_circle_obstacles: 4,
+        num_rect_obstacles: 1, max_steps: 500}
       metric: food_delivered
-      threshold: 40.0
+      threshold: 45.0
       budget: 128000
     - name: p3-dense-circles
-      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 7.0,
-               num_circle_obstacles: 6, num_rect_obstacles: 1, max_steps: 500}
+      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 7.0, num_circle_obstacles: 6,
+        num_rect_obstacles: 1, max_steps: 500}
+      metric: food_delivered
+      threshold: 45.0
+      budget: 128000
+    - name: p3-dense-all
+      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 7.0, num_circle_obstacles: 6,
+        num_rect_obstacles: 3, max_steps: 500}
       metric: food_delivered
       threshold: 40.0
       budget: 128000
-    - name: p3-dense-all
-      params: {num_active_agents: 16, num_active_sources: 3, food_min_distance: 7.0,
-               num_circle_obstacles: 6, num_rect_obstacles: 3, max_steps: 500}
-      metric: food_delivered
-      threshold: 38.0
-      budget: 128000
     - name: p3-target
-      params: {}               # the default scenario: what the benchmark evaluates
+      params: {}
 run:
   seed: 0
   log_every: 10

@@ -36,12 +36,13 @@ import operator
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from stigmax._closing import Closing
 
 __all__ = ["Checkpointer", "PyTree"]
 
@@ -196,7 +197,7 @@ def _check_template(template: PyTree, stored: list[_Leaf], where: str) -> None:
         )
 
 
-class Checkpointer:
+class Checkpointer(Closing):
     """Saves and restores training states (pytree + JSON metadata) by step in one directory.
 
     Args:
@@ -407,17 +408,6 @@ class Checkpointer:
         self._closed = True
         with _quiet_orbax():
             self._manager.close()
-
-    def __enter__(self) -> Checkpointer:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"Checkpointer({str(self._directory)!r}, max_to_keep={self._max_to_keep})"

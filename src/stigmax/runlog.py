@@ -26,9 +26,9 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from types import TracebackType
 from typing import IO, Any
 
+from stigmax._closing import Closing
 from stigmax.cli import atomic_write_text
 
 METRICS_FILE = "metrics.jsonl"
@@ -157,7 +157,7 @@ def _parse_lines(text: str, path: Path) -> tuple[list[tuple[str, dict[str, Any]]
     return out, partial
 
 
-class MetricsLog:
+class MetricsLog(Closing):
     """Appends one JSON object per line to a run's ``metrics.jsonl``.
 
     Each line is flushed and ``fsync``-ed as it is written: training runs for hours and the last
@@ -267,17 +267,6 @@ class MetricsLog:
             self._file.close()
             self._file = None
 
-    def __enter__(self) -> MetricsLog:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
 
 def _is_real(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -288,7 +277,7 @@ def _is_real(value: Any) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
-class TensorBoardLog:
+class TensorBoardLog(Closing):
     """A thin wrapper over ``tensorboardX.SummaryWriter`` that takes whole metric dicts.
 
     The metrics file is the record of truth; TensorBoard is for looking at curves. So values that
@@ -336,17 +325,6 @@ class TensorBoardLog:
             self._writer.close()
             self._closed = True
 
-    def __enter__(self) -> TensorBoardLog:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
 
 # --------------------------------------------------------------------------------------------
 # Progress
@@ -393,7 +371,7 @@ def _format_duration(seconds: float) -> str:
     return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s" if m else f"{s}s"
 
 
-class Progress:
+class Progress(Closing):
     """Training progress: a rich bar on a terminal, a sparse plain line elsewhere.
 
     ``update`` takes the absolute number of steps done (not an increment), so a resumed run and a
@@ -514,17 +492,6 @@ class Progress:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
-
-    def __enter__(self) -> Progress:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 # --------------------------------------------------------------------------------------------

@@ -127,17 +127,36 @@ def load_config(
 
 
 @dataclasses.dataclass
-class Setup:
-    """A validated config turned into objects: env, trainer, runner settings."""
+class Phase:
+    """One phase of a curriculum: its env (static config), trainer and stages."""
 
-    config: dict[str, Any]
+    name: str
     env: MultiAgentEnv
     trainer: MAPPO
+
+
+@dataclasses.dataclass
+class Setup:
+    """A validated config turned into objects: one env and trainer per curriculum phase."""
+
+    config: dict[str, Any]
+    phases: list[Phase]
     run: RunConfig
+    total_env_steps: int
+
+    @property
+    def env(self) -> MultiAgentEnv:
+        """The target env: the last phase's (what evaluation and ``load_policy`` use)."""
+        return self.phases[-1].env
+
+    @property
+    def trainer(self) -> MAPPO:
+        """The last phase's trainer (its actor is the trained policy's network)."""
+        return self.phases[-1].trainer
 
 
 def build(config: Mapping[str, Any]) -> Setup:
-    """Validates a merged config and builds the env, curriculum and trainer.
+    """Validates a merged config and builds the env, curriculum phases and trainers.
 
     Raises:
         ValueError: naming the section, key and allowed values of the first bad entry.
@@ -146,20 +165,61 @@ def build(config: Mapping[str, Any]) -> Setup:
     env_id = config.get("env")
     if not isinstance(env_id, str):
         raise ValueError(f"train config: 'env' must be an env id string, got {env_id!r}")
-    env = make(env_id, **dict(config.get("env_config") or {}))
-    algo = make_config(config.get("algo") or {})
+    env_config = dict(config.get("env_config") or {})
+    algo_over = dict(config.get("algo") or {})
+    algo = make_config(algo_over)
     run = P.apply(RunConfig(), dict(config.get("run") or {}), "run")
     spec = config.get("curriculum")
-    curriculum = cur.Curriculum.from_dict(spec) if spec else None
-    trainer = MAPPO(env, algo, curriculum)
+    curriculum = cur.Curriculum.from_dict(spec) if spec else cur.Curriculum.single()
+    phases = []
+    for part in cur.split_phases(curriculum):
+        first = part.stages[0]
+        label = f"phase of stage '{first.name}'"
+        try:
+            env = make(env_id, **{**env_config, **dict(first.env_config)})
+            phase_algo = algo
+            if first.num_envs:
+                phase_algo = make_config({**algo_over, "num_envs": first.num_envs})
+            trainer = MAPPO(env, phase_algo, part)
+        except ValueError as err:
+            if len(curriculum.stages) == 1:
+                raise
+            raise ValueError(f"curriculum {label}: {err}") from None
+        phases.append(Phase(first.name, env, trainer))
+    widths = {p.env.observation_space().shape for p in phases}
+    if len(widths) > 1:
+        raise ValueError(
+            f"curriculum: every phase must give the same observation shape, got {sorted(widths)}"
+        )
     resolved = {
         "env": env_id,
-        "env_config": dict(config.get("env_config") or {}),
+        "env_config": env_config,
         "algo": dataclasses.asdict(algo),
-        "curriculum": trainer.curriculum.to_dict(),
+        "curriculum": curriculum.to_dict(),
         "run": dataclasses.asdict(run),
     }
-    return Setup(resolved, env, trainer, run)
+    return Setup(resolved, phases, run, algo.total_env_steps)
+
+
+def transfer(old: TrainState, trainer: MAPPO) -> TrainState:
+    """The first state of a new phase: fresh envs and hidden states, the old phase's learning state.
+
+    Parameters, optimiser states, value-normaliser moments and the counters carry over; the
+    curriculum restarts at the phase's first stage. Deterministic in ``old`` (its key seeds the new
+    environments), so a resumed run switches phases exactly as a straight one.
+    """
+    k_init, k_next = jax.random.split(old.key)
+    fresh = jax.jit(trainer.init)(k_init)
+    return fresh.replace(
+        actor_params=old.actor_params,
+        critic_params=old.critic_params,
+        actor_opt=old.actor_opt,
+        critic_opt=old.critic_opt,
+        value_stats=old.value_stats,
+        key=k_next,
+        update=old.update,
+        env_steps=old.env_steps,
+    )
 
 
 # ------------------------------------------------------------------------------------------ running
@@ -264,37 +324,47 @@ def train(
     evaluate = make_policy_evaluator(setup, rc.eval_episodes, rc.eval_deterministic)
     chunk = rc.log_every
     ckpt_every = -(-rc.checkpoint_every // chunk) * chunk
-    total = trainer.num_updates if max_updates is None else min(max_updates, trainer.num_updates)
-    init = jax.jit(trainer.init)
-    run_chunk = jax.jit(trainer.run, static_argnums=1)
+    runners: dict[int, Any] = {}
     key = jax.random.PRNGKey(rc.seed)
 
     with Checkpointer(run_dir / CHECKPOINT_DIR, max_to_keep=rc.keep_checkpoints) as ckpt:
         start = ckpt.latest_step() if resume is not None else None
+        phase = 0
         if start is None:
-            ts = init(key)
+            ts = jax.jit(setup.phases[0].trainer.init)(key)
         else:
-            ts, _ = ckpt.restore(jax.eval_shape(init, key), start)
+            phase = int(ckpt.restore_metadata(start).get("phase", 0))
+            template = jax.eval_shape(setup.phases[phase].trainer.init, key)
+            ts, _ = ckpt.restore(template, start)
         log = MetricsLog(run_dir / "metrics.jsonl")
         if start is not None:
             log.truncate_after(start)
-        done = int(ts.update)
-        agents_per_step = trainer.num_agents
         with (
             log,
             TensorBoardLog(run_dir / "tb") as tb,
             Progress(
-                total * trainer.steps_per_update * agents_per_step,
-                initial=done * trainer.steps_per_update * agents_per_step,
+                setup.total_env_steps,
+                initial=int(ts.env_steps),
                 enabled=rc.progress,
-                unit="agent-steps",
+                unit="env-steps",
                 keys=("return", "food", "stage"),
             ) as bar,
         ):
-            while done < total:
-                n = min(chunk, total - done)
+            while True:
+                trainer = setup.phases[phase].trainer
+                done = int(ts.update)
+                remaining = -(
+                    -(setup.total_env_steps - int(ts.env_steps)) // trainer.steps_per_update
+                )
+                if max_updates is not None:
+                    remaining = min(remaining, max_updates - done)
+                if remaining <= 0:
+                    break
+                n = min(chunk, remaining)
+                if phase not in runners:
+                    runners[phase] = jax.jit(trainer.run, static_argnums=1)
                 t0 = time.perf_counter()
-                ts, metrics = run_chunk(ts, n)
+                ts, metrics = runners[phase](ts, n)
                 jax.block_until_ready(ts)
                 seconds = time.perf_counter() - t0
                 done = int(ts.update)
@@ -306,15 +376,20 @@ def train(
                 check_finite(
                     {"actor": ts.actor_params, "critic": ts.critic_params}, f"update {done}"
                 )
-                rate = n * trainer.steps_per_update * agents_per_step / seconds
+                env_rate = n * trainer.steps_per_update / seconds
+                finished = int(ts.env_steps) >= setup.total_env_steps or (
+                    max_updates is not None and done >= max_updates
+                )
                 record = {
                     "update": done,
                     "env_steps": int(ts.env_steps),
-                    "agent_steps_per_s": rate,
+                    "phase": phase,
+                    "agent_steps_per_s": env_rate * trainer.num_agents,
+                    "env_steps_per_s": env_rate,
                     "seconds": seconds,
                     **means,
                 }
-                if (rc.eval_every and done % rc.eval_every < n) or done >= total:
+                if (rc.eval_every and done % rc.eval_every < n) or finished:
                     scores = jax.device_get(
                         evaluate(ts.actor_params, jax.random.PRNGKey(rc.seed + 1))
                     )
@@ -322,16 +397,21 @@ def train(
                 log.write(record)
                 tb.scalars(done, {k: v for k, v in record.items() if k != "update"})
                 bar.update(
-                    done * trainer.steps_per_update * agents_per_step,
+                    int(ts.env_steps),
                     {
-                        "rate": rate,
+                        "rate": env_rate,
                         "return": means.get("episode/return", float("nan")),
                         "food": means.get("episode/food_delivered", float("nan")),
                         "stage": means["stage"],
                     },
                 )
-                if done % ckpt_every == 0 or done >= total:
-                    ckpt.save(done, ts, {"update": done, "env_steps": int(ts.env_steps)})
+                switched = bool(ts.curriculum.complete) and phase < len(setup.phases) - 1
+                if switched:
+                    phase += 1
+                    ts = transfer(ts, setup.phases[phase].trainer)
+                if done % ckpt_every == 0 or finished or switched:
+                    meta = {"update": done, "env_steps": int(ts.env_steps), "phase": phase}
+                    ckpt.save(done, ts, meta)
     return run_dir
 
 
@@ -344,8 +424,9 @@ def load_run(run: str | Path, step: int | None = None) -> tuple[Setup, TrainStat
     if not (run_dir / CONFIG_FILE).is_file():
         raise ValueError(f"{run_dir}: no {CONFIG_FILE}; not a stigmax run directory")
     setup = build(yaml.safe_load((run_dir / CONFIG_FILE).read_text()))
-    template = jax.eval_shape(setup.trainer.init, jax.random.PRNGKey(0))
     with Checkpointer(run_dir / CHECKPOINT_DIR) as ckpt:
+        phase = int(ckpt.restore_metadata(step).get("phase", 0))
+        template = jax.eval_shape(setup.phases[phase].trainer.init, jax.random.PRNGKey(0))
         ts, _ = ckpt.restore(template, step)
     return setup, ts
 

@@ -15,6 +15,14 @@ Promotion rules, per stage (the last stage never promotes):
 
 Parameters and optimiser state carry over from stage to stage; the environments restart on promotion so
 that no episode mixes two stages.
+
+Phases. A stage may also change the *static* env config (``env_config``, e.g. ``num_agents``) and the
+number of parallel environments (``num_envs``). Consecutive stages with the same static settings form a
+*phase*, compiled once; :func:`split_phases` cuts a curriculum into phases and the runner
+(:func:`stigmax.train.train`) moves from one to the next when the phase's last stage promotes, carrying
+parameters, optimiser and normaliser state over. A single-agent phase is then a batch of one-agent
+arenas instead of one live agent among idle slots: the same compute gives every update
+``num_agents`` times more experience.
 """
 
 from __future__ import annotations
@@ -47,6 +55,8 @@ class Stage:
         metric: episode metric that promotes (an ``info["metrics"]`` key or ``"return"``), or None.
         threshold: promotion threshold of ``metric``'s windowed mean.
         budget: environment steps (summed over parallel envs) after which the stage promotes; 0 = none.
+        env_config: static env overrides of this stage's phase (merged onto the run's env_config).
+        num_envs: parallel environments of this stage's phase; 0 = the trainer's ``num_envs``.
     """
 
     name: str
@@ -54,6 +64,13 @@ class Stage:
     metric: str | None = None
     threshold: float | None = None
     budget: int = 0
+    env_config: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    num_envs: int = 0
+
+    @property
+    def phase_key(self) -> tuple:
+        """What a phase shares: the static env overrides and the number of environments."""
+        return (tuple(sorted(self.env_config.items())), self.num_envs)
 
     def __post_init__(self) -> None:
         if (self.metric is None) != (self.threshold is None):
@@ -65,9 +82,13 @@ class Stage:
             raise ValueError(
                 f"curriculum stage '{self.name}': 'budget' = {self.budget} must be >= 0"
             )
+        if int(self.num_envs) < 0:
+            raise ValueError(
+                f"curriculum stage '{self.name}': 'num_envs' = {self.num_envs} must be >= 0"
+            )
 
 
-_STAGE_KEYS = ("name", "params", "metric", "threshold", "budget")
+_STAGE_KEYS = ("name", "params", "metric", "threshold", "budget", "env_config", "num_envs")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,10 +127,12 @@ class Curriculum:
                 if key not in _STAGE_KEYS:
                     raise ValueError(unknown_key_message(f"curriculum stage {i}", key, _STAGE_KEYS))
             params = item.get("params") or {}
-            if not isinstance(params, Mapping):
-                raise ValueError(
-                    f"curriculum stage {i}: 'params' must be a mapping, got {params!r}"
-                )
+            env_config = item.get("env_config") or {}
+            for field, value in (("params", params), ("env_config", env_config)):
+                if not isinstance(value, Mapping):
+                    raise ValueError(
+                        f"curriculum stage {i}: '{field}' must be a mapping, got {value!r}"
+                    )
             threshold = item.get("threshold")
             stages.append(
                 Stage(
@@ -118,6 +141,8 @@ class Curriculum:
                     metric=item.get("metric"),
                     threshold=None if threshold is None else float(threshold),
                     budget=int(item.get("budget", 0)),
+                    env_config=dict(env_config),
+                    num_envs=int(item.get("num_envs", 0)),
                 )
             )
         return cls(stages=tuple(stages), window=int(spec.get("window", 20)))
@@ -133,10 +158,23 @@ class Curriculum:
                     "metric": s.metric,
                     "threshold": s.threshold,
                     "budget": s.budget,
+                    "env_config": dict(s.env_config),
+                    "num_envs": s.num_envs,
                 }
                 for s in self.stages
             ],
         }
+
+
+def split_phases(curriculum: Curriculum) -> list[Curriculum]:
+    """Cuts a curriculum into phases: runs of consecutive stages with the same static settings."""
+    phases: list[list[Stage]] = []
+    for stage in curriculum.stages:
+        if phases and phases[-1][-1].phase_key == stage.phase_key:
+            phases[-1].append(stage)
+        else:
+            phases.append([stage])
+    return [Curriculum(stages=tuple(p), window=curriculum.window) for p in phases]
 
 
 @struct.dataclass
@@ -212,6 +250,7 @@ class CurriculumState:
     buffer: Array  # (W, M) float32 ring buffer of the last W finished episodes' records
     count: Array  # () int32 episodes finished in this stage (saturates at W for the mean)
     cursor: Array  # () int32 next ring-buffer row
+    complete: Array  # () bool the last stage met its promotion rule: the phase is done
 
 
 def init_curriculum_state(tables: CurriculumTables) -> CurriculumState:
@@ -222,6 +261,7 @@ def init_curriculum_state(tables: CurriculumTables) -> CurriculumState:
         buffer=jnp.zeros((tables.window, len(tables.metric_names)), jnp.float32),
         count=jnp.zeros((), jnp.int32),
         cursor=jnp.zeros((), jnp.int32),
+        complete=jnp.zeros((), bool),
     )
 
 
@@ -251,16 +291,26 @@ def windowed_mean(state: CurriculumState, column: Array) -> Array:
     return jnp.where(state.count > 0, total / jnp.maximum(state.count, 1), jnp.nan)
 
 
-def should_promote(state: CurriculumState, tables: CurriculumTables) -> Array:
-    """Whether the current stage is done (see the module docstring); False on the last stage."""
+def stage_done(state: CurriculumState, tables: CurriculumTables) -> Array:
+    """Whether the current stage met its promotion rule (see the module docstring)."""
     stage = state.stage
     column = tables.metric_index[stage]
     full = state.count >= tables.window
     by_metric = (column >= 0) & full & (windowed_mean(state, column) >= tables.threshold[stage])
     budget = tables.budget[stage]
     by_budget = (budget > 0) & (state.stage_steps >= budget)
-    last = stage >= tables.num_stages - 1
-    return (by_metric | by_budget) & ~last
+    return by_metric | by_budget
+
+
+def should_promote(state: CurriculumState, tables: CurriculumTables) -> Array:
+    """Whether to move to the next stage: the stage is done and is not the phase's last."""
+    return stage_done(state, tables) & (state.stage < tables.num_stages - 1)
+
+
+def mark_complete(state: CurriculumState, tables: CurriculumTables) -> CurriculumState:
+    """Sets ``complete`` once the last stage is done; the runner then starts the next phase."""
+    last = state.stage >= tables.num_stages - 1
+    return state.replace(complete=state.complete | (last & stage_done(state, tables)))
 
 
 def advance(state: CurriculumState, promote: Array) -> CurriculumState:

@@ -250,6 +250,12 @@ class MAPPO:
                 f"(num_envs x agents x rollout_len / chunk_len)"
             )
         self.curriculum = curriculum or cur.Curriculum.single()
+        if len(cur.split_phases(self.curriculum)) > 1:
+            raise ValueError(
+                "this curriculum changes env_config or num_envs between stages (several phases); "
+                "one trainer runs one phase: train it with stigmax.train.train, which switches "
+                "phases, or give each phase its own MAPPO"
+            )
         probe_metrics = self._metric_names()
         self.metric_names = probe_metrics
         self.tables = cur.compile_curriculum(self.curriculum, env, probe_metrics)
@@ -541,6 +547,7 @@ class MAPPO:
         cstate = cur.record_episodes(cstate, records, dones)
         cstate = cstate.replace(stage_steps=cstate.stage_steps + self.steps_per_update)
         promote = cur.should_promote(cstate, self.tables)
+        cstate = cur.mark_complete(cstate, self.tables)
         cstate = cur.advance(cstate, promote)
         # On promotion every env restarts under the new stage's params.
         runner = jax.lax.cond(

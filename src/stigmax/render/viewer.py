@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import contextlib
 import io
-from types import TracebackType
 from typing import Any
 
 import numpy as np
 
+from stigmax._closing import Closing
 
-class Viewer:
+
+class Viewer(Closing):
     """Shows RGB frames in a window, with pause and quit keys and an optional frame-rate cap.
 
     Keys: ``space`` pauses and resumes (while paused, :meth:`show` waits, which pauses the caller's
@@ -112,14 +113,3 @@ class Viewer:
         self.paused = False
         self._screen = None
         self._pg.display.quit()
-
-    def __enter__(self) -> Viewer:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
