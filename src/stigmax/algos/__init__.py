@@ -1,4 +1,5 @@
-"""Training algorithms; ``ppo_core`` holds the pieces every PPO-family trainer shares."""
+"""Training algorithms: ``ppo_core`` holds the pieces every PPO-family trainer shares, ``mappo`` the
+recurrent MAPPO/IPPO trainer, ``curriculum`` its stages and phases."""
 
 from stigmax.algos.ppo_core import (
     LossInfo,
