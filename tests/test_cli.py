@@ -75,6 +75,7 @@ def test_demo_trains_compares_and_writes_summary_metrics_and_video(tmp_path: Pat
     assert set(json.loads((tmp_path / "metrics.json").read_text())) == {
         "learned (greedy)",
         "learned (sampled)",
+        "learned (greedy), no pheromone",
         "rules + pheromone",
         "rules, no pheromone",
         "random",

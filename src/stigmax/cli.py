@@ -239,6 +239,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     entries = {
         "learned (greedy)": (learned, params),
         "learned (sampled)": (LearnedPolicy(env, actor, ts.actor_params, False), params),
+        # Does the learned swarm use stigmergy? The same policy with the field switched off.
+        "learned (greedy), no pheromone": (learned, env.replace_params(pheromone_enabled=False)),
         "rules + pheromone": (rules, params),
         "rules, no pheromone": (rules, env.replace_params(pheromone_enabled=False)),
         "random": (make_policy("random", env), params),

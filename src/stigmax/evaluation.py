@@ -7,6 +7,7 @@ plays the same episodes (same reset keys), so differences come from the controll
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -36,8 +37,15 @@ def evaluate_entries(
 
 
 def welch(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
-    """Welch's two-sided t-test of ``mean(a) != mean(b)``, with the difference of means."""
-    t = stats.ttest_ind(np.asarray(a, np.float64), np.asarray(b, np.float64), equal_var=False)
+    """Welch's two-sided t-test of ``mean(a) != mean(b)``, with the difference of means.
+
+    A swarm that scores the same in every episode (e.g. all items delivered) has zero variance;
+    the test is then the one-sample t-test of the other group against that constant, which is
+    still valid, so SciPy's precision warning for constant samples is silenced.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Precision loss occurred", category=RuntimeWarning)
+        t = stats.ttest_ind(np.asarray(a, np.float64), np.asarray(b, np.float64), equal_var=False)
     return {
         "t": float(t.statistic),
         "p": float(t.pvalue),
