@@ -44,7 +44,9 @@ def welch(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     still valid, so SciPy's precision warning for constant samples is silenced.
     """
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Precision loss occurred", category=RuntimeWarning)
+        warnings.filterwarnings(
+            "ignore", message="Precision loss occurred", category=RuntimeWarning
+        )
         t = stats.ttest_ind(np.asarray(a, np.float64), np.asarray(b, np.float64), equal_var=False)
     return {
         "t": float(t.statistic),
