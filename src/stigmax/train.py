@@ -25,7 +25,7 @@ import copy
 import dataclasses
 import datetime as _dt
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -464,10 +464,3 @@ def load_policy(
 def is_run_dir(path: str | Path) -> bool:
     """Whether ``path`` looks like a run directory (it holds a ``config.yaml``)."""
     return (Path(path) / CONFIG_FILE).is_file()
-
-
-def parse_cli_overrides(pairs: Sequence[str] | None) -> dict[str, Any]:
-    """``["algo.lr=1e-3", ...]`` → ``{"algo.lr": 0.001}``, values parsed as YAML."""
-    from stigmax.cli import parse_overrides
-
-    return parse_overrides(list(pairs or []))

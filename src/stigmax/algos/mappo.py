@@ -134,6 +134,7 @@ class RunnerState:
 
     env_state: Any  # batched env state, leaves (E, ...)
     obs: Array  # (E, N, F)
+    critic_in: Array  # (E, N, G) the critic's input for `obs`: global state, or obs for IPPO
     last_done: Array  # (E,) bool: the previous step ended the episode (resets the hidden state)
     actor_carry: Array  # (E * N, Ha)
     critic_carry: Array  # (E * N, Hc)
@@ -240,6 +241,8 @@ class MAPPO:
         self.actor = actor if actor is not None else default_actor
         self.critic = critic if critic is not None else default_critic
         self.num_agents = env.num_agents
+        # A Discrete space's actions are scalars per agent; the head's are (..., 1).
+        self._discrete = isinstance(env.action_space(), Discrete)
         self.batch = config.num_envs * env.num_agents
         self.steps_per_update = config.num_envs * config.rollout_len
         self.num_updates = max(1, config.total_env_steps // self.steps_per_update)
@@ -318,6 +321,7 @@ class MAPPO:
         runner = RunnerState(
             env_state=env_state,
             obs=obs,
+            critic_in=self._critic_input(obs, env_state, params),
             last_done=jnp.ones((e,), bool),
             actor_carry=self.actor.initialize_carry(self.batch),
             critic_carry=self.critic.initialize_carry(self.batch),
@@ -333,7 +337,7 @@ class MAPPO:
         obs = self._flat(runner.obs)[None]
         resets = jnp.ones((1, self.batch), bool)
         actor_params = self.actor.init(k_actor, runner.actor_carry, obs, resets)
-        critic_in = self._flat(self._critic_input(runner.obs, runner.env_state, params))[None]
+        critic_in = self._flat(runner.critic_in)[None]
         critic_params = self.critic.init(k_critic, runner.critic_carry, critic_in, resets)
         return TrainState(
             actor_params=actor_params,
@@ -362,7 +366,7 @@ class MAPPO:
             k_act, k_env = jax.random.split(key_t)
             reset = jnp.repeat(runner.last_done, n)  # (B,)
             obs = self._flat(runner.obs)
-            critic_in = self._flat(self._critic_input(runner.obs, runner.env_state, params))
+            critic_in = self._flat(runner.critic_in)
             alive = self._flat(jax.vmap(self.env.alive_of)(runner.env_state))
             actor_carry, dist = self.actor.apply(
                 ts.actor_params, runner.actor_carry, obs, reset, method="step"
@@ -373,7 +377,7 @@ class MAPPO:
                 ts.critic_params, runner.critic_carry, critic_in, reset, method="step"
             )
             env_actions = action.reshape((e, n, *action.shape[1:]))
-            if len(action_nvec(self.env)) == 1 and isinstance(self.env.action_space(), Discrete):
+            if self._discrete:
                 env_actions = env_actions[..., 0]
             next_obs, env_state, reward, terminated, truncated, info = self.env.step_batch(
                 jax.random.split(k_env, e), runner.env_state, env_actions, params
@@ -396,6 +400,20 @@ class MAPPO:
                 jnp.any(trunc), final_values, lambda: jnp.zeros((self.batch,), jnp.float32)
             )
             done = info["episode_done"]  # (E,)
+            # The next step's critic input. Where no episode ended it is the final global state
+            # the env already computed; only reset envs need theirs recomputed.
+            if cfg.critic == "local":
+                next_critic_in = next_obs
+            else:
+                next_critic_in = jax.lax.cond(
+                    jnp.any(done),
+                    lambda: jnp.where(
+                        done[:, None, None],
+                        self._critic_input(next_obs, env_state, params),
+                        info["final_global_state"],
+                    ),
+                    lambda: info["final_global_state"],
+                )
             ep_return = runner.ep_return + jnp.sum(reward, axis=1)
             record = jnp.stack(
                 [info["metrics"][k] for k in self.metric_names[:-1]] + [ep_return], axis=1
@@ -418,6 +436,7 @@ class MAPPO:
             runner = RunnerState(
                 env_state=env_state,
                 obs=next_obs,
+                critic_in=next_critic_in,
                 last_done=done,
                 actor_carry=actor_carry,
                 critic_carry=critic_carry,
@@ -430,9 +449,12 @@ class MAPPO:
         )
         # Bootstrap after the last step: the critic's value of the next observation, carry carried on.
         reset = jnp.repeat(runner.last_done, n)
-        critic_in = self._flat(self._critic_input(runner.obs, runner.env_state, params))
         _, last_value = self.critic.apply(
-            ts.critic_params, runner.critic_carry, critic_in, reset, method="step"
+            ts.critic_params,
+            runner.critic_carry,
+            self._flat(runner.critic_in),
+            reset,
+            method="step",
         )
         episodes = {"records": records, "dones": dones}  # (T, E, M), (T, E)
         return runner, traj, self._raw_value(ts.value_stats, last_value), episodes
