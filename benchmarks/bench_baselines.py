@@ -12,10 +12,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from stigmax.bench import machine_info
 from stigmax.cli import atomic_write_text, evaluate_policies
+from stigmax.experiments.stats import welch_t
 from stigmax.jaxcache import enable_compilation_cache
 
 
@@ -40,12 +40,7 @@ def main() -> None:
         ("rules/pheromone", "random/pheromone"),
         ("rules/no-pheromone", "random/no-pheromone"),
     ]:
-        t = stats.ttest_ind(food[a], food[b], equal_var=False)
-        tests[f"{a} vs {b}"] = {
-            "t": float(t.statistic),
-            "p": float(t.pvalue),
-            "mean_diff": float(food[a].mean() - food[b].mean()),
-        }
+        tests[f"{a} vs {b}"] = welch_t(food[a], food[b])
     print("\n| swarm | food delivered per episode (mean, 95% CI) | pickups | coverage |")
     print("|---|---:|---:|---:|")
     for k, v in results.items():

@@ -27,7 +27,8 @@ import numpy as np
 
 from stigmax.bench import machine_info
 from stigmax.cli import atomic_write_text, parse_overrides, summarize
-from stigmax.evaluation import evaluate_entries, welch
+from stigmax.evaluation import evaluate_entries
+from stigmax.experiments.stats import welch_t
 from stigmax.jaxcache import enable_compilation_cache
 from stigmax.policies import make_policy
 from stigmax.policies.learned import LearnedPolicy
@@ -115,7 +116,7 @@ def main() -> None:
     per_seed = {k: [float(x.mean()) for x in v] for k, v in pooled.items()}
     summary = {k: summarize(v) for k, v in food.items()}
     tests = {
-        f"{a} vs {b}": welch(food[a], food[b])
+        f"{a} vs {b}": welch_t(food[a], food[b])
         for a in ("learned (greedy)", "learned (sampled)")
         for b in ("rules + pheromone", "rules, no pheromone", "random")
     }

@@ -7,16 +7,15 @@ plays the same episodes (same reset keys), so differences come from the controll
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping
 from typing import Any
 
 import jax
 import numpy as np
-from scipy import stats
 
 from stigmax.cli import summarize
 from stigmax.core.env import MultiAgentEnv
+from stigmax.experiments.stats import welch_t
 from stigmax.policies.base import Policy
 from stigmax.rollout import make_evaluate
 
@@ -34,25 +33,6 @@ def evaluate_entries(
         metrics = make_evaluate(env, policy, episodes, int(params.max_steps))(key, params)
         out[label] = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
     return out
-
-
-def welch(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
-    """Welch's two-sided t-test of ``mean(a) != mean(b)``, with the difference of means.
-
-    A swarm that scores the same in every episode (e.g. all items delivered) has zero variance;
-    the test is then the one-sample t-test of the other group against that constant, which is
-    still valid, so SciPy's precision warning for constant samples is silenced.
-    """
-    with warnings.catch_warnings():
-        warnings.filterwarnings(
-            "ignore", message="Precision loss occurred", category=RuntimeWarning
-        )
-        t = stats.ttest_ind(np.asarray(a, np.float64), np.asarray(b, np.float64), equal_var=False)
-    return {
-        "t": float(t.statistic),
-        "p": float(t.pvalue),
-        "mean_diff": float(np.mean(a) - np.mean(b)),
-    }
 
 
 def comparison_table(
@@ -75,7 +55,7 @@ def comparison_table(
             if label == reference:
                 row += " — | — |"
             else:
-                w = welch(metrics[metric], results[reference][metric])
+                w = welch_t(metrics[metric], results[reference][metric])
                 row += f" {w['mean_diff']:+.2f} | {w['p']:.1e} |"
         lines.append(row)
     return "\n".join(lines)

@@ -16,6 +16,7 @@ dicts of Python floats, ready for JSON and tables.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -102,9 +103,18 @@ def cohens_d(a: ArrayLike, b: ArrayLike) -> float:
 
 
 def welch_t(a: ArrayLike, b: ArrayLike) -> dict[str, float]:
-    """Welch's two-sided t-test (unequal variances) with the mean difference and Cohen's d."""
+    """Welch's two-sided t-test (unequal variances) with the mean difference and Cohen's d.
+
+    A swarm that scores the same in every episode (e.g. all items delivered) has zero variance; the
+    test is then the one-sample t-test of the other group against that constant, which is still
+    valid, so SciPy's precision warning for constant samples is silenced.
+    """
     x, y = _clean(a, "a"), _clean(b, "b")
-    result = stats.ttest_ind(x, y, equal_var=False)
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore", message="Precision loss occurred", category=RuntimeWarning
+        )
+        result = stats.ttest_ind(x, y, equal_var=False)
     return {
         "t": float(result.statistic),
         "p": float(result.pvalue),
