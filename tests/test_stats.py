@@ -88,3 +88,8 @@ def test_iqm_and_stratified_bootstrap():
     assert r1["ci_low"] <= r1["iqm"] <= r1["ci_high"] and r1["ci_high"] - r1["ci_low"] > 0
     with pytest.raises(ValueError, match=r"'confidence' = 1\.5"):
         stats.iqm_bootstrap_ci(scores, confidence=1.5)
+
+
+def test_two_way_anova_of_a_constant_response_is_nan_not_noise() -> None:
+    out = stats.two_way_anova([3.0] * 8, [0, 0, 1, 1] * 2, [0, 1, 0, 1] * 2, ("a", "b"))
+    assert all(np.isnan(v["p"]) and np.isnan(v["partial_eta_squared"]) for v in out.values())

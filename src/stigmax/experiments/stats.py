@@ -76,11 +76,22 @@ def two_way_anova(
         raise ValueError(
             f"two-way ANOVA: {y.size} values but {len(factor_a)} and {len(factor_b)} factor levels"
         )
-    frame = pd.DataFrame({"y": y, "a": [str(v) for v in factor_a], "b": [str(v) for v in factor_b]})
-    model = ols("y ~ C(a) * C(b)", data=frame).fit()
-    table = sm.stats.anova_lm(model, typ=2)
-    ss_resid = float(table.loc["Residual", "sum_sq"])
     a, b = names
+    if np.ptp(y) == 0:
+        # A constant response: every sum of squares is rounding noise, so no F means anything.
+        nan = {"F": float("nan"), "p": float("nan"), "df": float("nan")}
+        return {t: {**nan, "partial_eta_squared": float("nan")} for t in (a, b, f"{a}:{b}")}
+    frame = pd.DataFrame({"y": y, "a": [str(v) for v in factor_a], "b": [str(v) for v in factor_b]})
+    with warnings.catch_warnings():
+        # A degenerate design (a constant response, no residual degrees of freedom) gives NaN
+        # terms, which the result reports as NaN; statsmodels' warnings about it add nothing.
+        warnings.filterwarnings(
+            "ignore", message="covariance of constraints does not have full rank"
+        )
+        warnings.filterwarnings("ignore", category=RuntimeWarning)
+        model = ols("y ~ C(a) * C(b)", data=frame).fit()
+        table = sm.stats.anova_lm(model, typ=2)
+    ss_resid = float(table.loc["Residual", "sum_sq"])
     out = {}
     for term, label in (("C(a)", a), ("C(b)", b), ("C(a):C(b)", f"{a}:{b}")):
         ss = float(table.loc[term, "sum_sq"])
@@ -146,7 +157,10 @@ def spearman(x: ArrayLike, y: ArrayLike) -> dict[str, float]:
     a, b = _clean(x, "x"), _clean(y, "y")
     if a.size != b.size:
         raise ValueError(f"Spearman: {a.size} values in 'x' but {b.size} in 'y'")
-    result = stats.spearmanr(a, b)
+    with warnings.catch_warnings():
+        # A constant input has no ranks to correlate: rho and p come back NaN, and say so.
+        warnings.filterwarnings("ignore", category=stats.ConstantInputWarning)
+        result = stats.spearmanr(a, b)
     return {"rho": float(result.statistic), "p": float(result.pvalue), "n": float(a.size)}
 
 

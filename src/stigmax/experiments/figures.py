@@ -1,0 +1,193 @@
+"""Experiment figures (matplotlib, PNG): bars with CIs, metric vs an ordered factor, paired differences,
+robustness panels (bars of several metrics side by side) and training curves.
+
+Every function takes the tidy table (or run directories) and a path, writes the PNG atomically and
+returns the path. Error bars are t-based 95% confidence intervals of the per-episode mean.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stigmax.experiments.spec import level_label
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    _plt().close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def _mean_ci(values: np.ndarray) -> tuple[float, float]:
+    from stigmax.cli import summarize
+
+    s = summarize(values)
+    half = (s["ci95_high"] - s["ci95_low"]) / 2 if s["n"] > 1 else 0.0
+    return s["mean"], half
+
+
+def _pretty(name: str) -> str:
+    return name.replace("_", " ")
+
+
+def _levels(frame: Any, factor: str) -> list[str]:
+    return list(dict.fromkeys(frame[factor].map(level_label)))
+
+
+def bars(
+    frame: Any, metrics: Sequence[str], x: str, path: Path, hue: str | None = None, title: str = ""
+) -> Path:
+    """Mean ± 95% CI of each metric per level of ``x`` (grouped by ``hue``), one panel per metric."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.6), squeeze=False)
+    xs = _levels(frame, x)
+    hues = _levels(frame, hue) if hue else [None]
+    width = 0.8 / len(hues)
+    for ax, metric in zip(axes[0], metrics, strict=True):
+        for j, h in enumerate(hues):
+            part = frame if h is None else frame[frame[hue].map(level_label) == h]
+            stats = [
+                _mean_ci(part[part[x].map(level_label) == lv][metric].to_numpy(np.float64))
+                if (part[x].map(level_label) == lv).any()
+                else (np.nan, 0.0)
+                for lv in xs
+            ]
+            pos = np.arange(len(xs)) + (j - (len(hues) - 1) / 2) * width
+            ax.bar(
+                pos,
+                [s[0] for s in stats],
+                width * 0.95,
+                yerr=[s[1] for s in stats],
+                capsize=3,
+                label=None if h is None else f"{_pretty(hue)} {h}",
+            )
+        ax.set_xticks(np.arange(len(xs)), xs, rotation=20 if max(map(len, xs)) > 8 else 0)
+        ax.set_ylabel(_pretty(metric))
+        ax.set_xlabel(_pretty(x))
+        ax.grid(axis="y", alpha=0.3)
+        if hue:
+            ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def lines(
+    frame: Any, metrics: Sequence[str], x: str, path: Path, hue: str | None = None, title: str = ""
+) -> Path:
+    """Mean ± 95% CI of each metric against a numeric factor ``x``, one line per ``hue`` level."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.4 * len(metrics), 3.6), squeeze=False)
+    hues = _levels(frame, hue) if hue else [None]
+    for ax, metric in zip(axes[0], metrics, strict=True):
+        for h in hues:
+            part = frame if h is None else frame[frame[hue].map(level_label) == h]
+            xs = sorted(part[x].unique())
+            stats = [_mean_ci(part[part[x] == v][metric].to_numpy(np.float64)) for v in xs]
+            mean = np.array([s[0] for s in stats])
+            half = np.array([s[1] for s in stats])
+            ax.plot(xs, mean, marker="o", label=None if h is None else f"{_pretty(hue)} {h}")
+            ax.fill_between(xs, mean - half, mean + half, alpha=0.2)
+        ax.set_xlabel(_pretty(x))
+        ax.set_ylabel(_pretty(metric))
+        ax.grid(alpha=0.3)
+        if hue:
+            ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def paired(
+    frame: Any,
+    metric: str,
+    factor: str,
+    a: Any,
+    b: Any,
+    path: Path,
+    pair_on: Sequence[str] = ("train_seed", "episode"),
+    title: str = "",
+) -> Path:
+    """Per-trial differences ``a − b`` over matched episodes, sorted, as bars (positive in green)."""
+    plt = _plt()
+    labels = frame[factor].map(level_label)
+    left = frame[labels == level_label(a)].set_index(list(pair_on))[metric]
+    right = frame[labels == level_label(b)].set_index(list(pair_on))[metric]
+    joined = left.to_frame("a").join(right.to_frame("b"), how="inner")
+    diff = np.sort((joined["a"] - joined["b"]).to_numpy(np.float64))[::-1]
+    fig, ax = plt.subplots(figsize=(6.5, 3.4))
+    colors = np.where(diff > 0, "tab:green", np.where(diff < 0, "tab:red", "tab:gray"))
+    ax.bar(np.arange(diff.size), diff, color=colors)
+    ax.axhline(0, color="black", lw=0.8)
+    ax.axhline(
+        float(diff.mean()) if diff.size else 0.0,
+        color="tab:blue",
+        ls="--",
+        lw=1,
+        label=f"mean Δ {diff.mean():+.2f}" if diff.size else "no pairs",
+    )
+    ax.set_xlabel("matched trial (sorted)")
+    ax.set_ylabel(f"Δ {_pretty(metric)} ({level_label(a)} − {level_label(b)})")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def training_curves(
+    runs: Mapping[str, Sequence[Path]],
+    path: Path,
+    metric: str = "eval/food_delivered",
+    title: str = "",
+) -> Path:
+    """``metric`` from each run's ``metrics.jsonl`` against env steps: mean over seeds, min–max band."""
+    from stigmax.runlog import MetricsLog
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    for name, dirs in runs.items():
+        curves = []
+        for d in dirs:
+            records = [r for r in MetricsLog.read(Path(d) / "metrics.jsonl") if metric in r]
+            if records:
+                curves.append(
+                    (
+                        np.array([r["env_steps"] for r in records], np.float64),
+                        np.array([r[metric] for r in records], np.float64),
+                    )
+                )
+        if not curves:
+            continue
+        grid = np.unique(np.concatenate([c[0] for c in curves]))
+        ys = np.stack([np.interp(grid, cx, cy) for cx, cy in curves])
+        ax.plot(grid, ys.mean(0), label=f"{name} ({len(curves)} seeds)")
+        ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(_pretty(metric.split("/")[-1]) + (" (greedy eval)" if "eval/" in metric else ""))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)

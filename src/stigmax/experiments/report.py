@@ -1,0 +1,213 @@
+"""``report.md`` beside the figures: per study the question, the design, the tests and why, the numbers,
+and whether the source document's finding was reproduced.
+
+The report is rebuilt from ``results.csv`` and the training runs every time an experiment finishes (or
+is resumed), so it never describes cells that are not on disk.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stigmax.experiments import figures as F
+from stigmax.experiments.analysis import WHY, run_analysis, select, verdict
+from stigmax.experiments.spec import Experiment, Study, level_label
+
+REPORT_FILE = "report.md"
+ANALYSIS_FILE = "analysis.json"
+FIGURES_DIR = "figures"
+
+
+def _fmt(x: float) -> str:
+    return "n/a" if not np.isfinite(x) else f"{x:.3g}" if abs(x) < 1000 else f"{x:,.0f}"
+
+
+def _means_table(frame: Any, study: Study) -> list[str]:
+    from stigmax.cli import summarize
+
+    factors = [f for f in study.factors if frame[f].nunique() > 1 or f == "policy"]
+    metrics = list(study.metrics) or ["food_delivered"]
+    head = "| " + " | ".join([*map(F._pretty, factors), "n", *map(F._pretty, metrics)]) + " |"
+    lines = [head, "|" + "---|" * len(factors) + "---:|" * (1 + len(metrics))]
+    keys = [frame[f].map(level_label) for f in factors]
+    for combo, part in frame.groupby(keys, sort=False) if factors else [((), frame)]:
+        combo = combo if isinstance(combo, tuple) else (combo,)
+        cells = []
+        for m in metrics:
+            s = summarize(part[m].to_numpy(np.float64))
+            cells.append(f"{_fmt(s['mean'])} [{_fmt(s['ci95_low'])}, {_fmt(s['ci95_high'])}]")
+        lines.append("| " + " | ".join([*map(str, combo), str(len(part)), *cells]) + " |")
+    return lines
+
+
+def _design(exp: Experiment, study: Study, frame: Any) -> str:
+    parts = [f"{F._pretty(f)} ∈ {{{', '.join(levels)}}}" for f, levels in study.factors.items()]
+    cells = frame["cell"].nunique()
+    trained = [p for p in study.factors.get("policy", {}).values() if p in exp.training]
+    seeds = sorted({s for p in trained for s in exp.training[p].seeds})
+    fixed = {**exp.env_config, **study.fixed}
+    text = (
+        f"{' × '.join(parts) or 'one condition'}; {cells} cells of {study.episodes} episodes "
+        f"(same evaluation key {exp.seed} in every cell, so episodes are matched across cells)"
+    )
+    if seeds:
+        text += f"; trained policies once per training seed ({', '.join(map(str, seeds))})"
+    if fixed:
+        text += "; env overrides " + ", ".join(f"`{k}={v}`" for k, v in fixed.items())
+    return text + f"; {len(frame)} episode rows."
+
+
+def _figure(
+    exp: Experiment, study: Study, fig: dict[str, Any], frame: Any, root: Path, i: int
+) -> Path:
+    out = root / FIGURES_DIR / f"{study.name}_{i}_{fig['kind']}.png"
+    title = fig.get("title", "")
+    frame = select(frame, fig.get("where"))
+    metrics = list(fig.get("metrics") or [fig.get("metric", "food_delivered")])
+    if fig["kind"] == "bars":
+        return F.bars(frame, metrics, fig["x"], out, fig.get("hue"), title)
+    if fig["kind"] == "lines":
+        return F.lines(frame, metrics, fig["x"], out, fig.get("hue"), title)
+    if fig["kind"] == "paired":
+        return F.paired(frame, metrics[0], fig["factor"], fig["a"], fig["b"], out, title=title)
+    runs = {
+        t: [exp.training[t].run_dir(root, s) for s in exp.training[t].seeds]
+        for t in fig.get("trainings") or list(exp.training)
+    }
+    return F.training_curves(runs, out, fig.get("metric", "eval/food_delivered"), title)
+
+
+def _training_lines(exp: Experiment, root: Path) -> list[str]:
+    from stigmax.runlog import MetricsLog
+
+    if not exp.training:
+        return []
+    lines = [
+        "| training | config | overrides | seeds | env steps | agent steps | minutes (mean) | final greedy eval food |",
+        "|---|---|---|---|---:|---:|---:|---:|",
+    ]
+    for t in exp.training.values():
+        steps, agent_steps, minutes, food = [], [], [], []
+        for s in t.seeds:
+            path = t.run_dir(root, s) / "metrics.jsonl"
+            if not path.is_file():
+                continue
+            records = MetricsLog.read(path)
+            train = [r for r in records if "seconds" in r]
+            if not train:
+                continue
+            steps.append(train[-1]["env_steps"])
+            agent_steps.append(
+                sum(
+                    r["agent_steps_per_s"] * r["seconds"] for r in train if "agent_steps_per_s" in r
+                )
+            )
+            minutes.append(sum(r["seconds"] for r in train) / 60)
+            evals = [r["eval/food_delivered"] for r in records if "eval/food_delivered" in r]
+            if evals:
+                food.append(evals[-1])
+        sets = ", ".join(f"`{k}={v}`" for k, v in t.set.items()) or "—"
+        cols = [
+            t.name,
+            f"`{t.config}`",
+            sets,
+            f"{len(steps)}/{len(t.seeds)}",
+            _fmt(float(np.mean(steps))) if steps else "—",
+            _fmt(float(np.mean(agent_steps))) if agent_steps else "—",
+            f"{np.mean(minutes):.1f}" if minutes else "—",
+            ", ".join(f"{x:.1f}" for x in food) if food else "—",
+        ]
+        lines.append("| " + " | ".join(cols) + " |")
+    return lines
+
+
+def write_report(exp: Experiment, root: Path, table: Any) -> Path:
+    """Runs every study's analyses and figures; writes ``analysis.json`` and ``report.md``."""
+    from stigmax.cli import atomic_write_text
+
+    root = Path(root)
+    all_results: dict[str, Any] = {}
+    sections: list[str] = []
+    summary_rows = []
+    for study in exp.studies:
+        frame = table[table["study"] == study.name] if len(table) else table
+        sec = [f"## {study.title}", ""]
+        if study.question:
+            sec += [f"**Question.** {study.question}", ""]
+        if study.finding:
+            sec += [f"**The document's finding.** {study.finding}", ""]
+        if frame is None or len(frame) == 0:
+            sec += ["_No finished cells yet._", ""]
+            sections += sec
+            summary_rows.append(f"| {study.title} | not run |")
+            continue
+        sec += [f"**Design.** {_design(exp, study, frame)}", ""]
+        sec += [*_means_table(frame, study), ""]
+        results, checks = [], []
+        for spec in study.analyses:
+            try:
+                r = run_analysis(frame, spec, exp.alpha)
+            except ValueError as err:
+                r = {"spec": dict(spec), "error": str(err), "checks": [], "summary": ""}
+            results.append(r)
+            checks += r["checks"]
+            head = f"- **{spec['test']}** on `{spec['metric']}`"
+            if spec.get("where"):
+                head += " where " + ", ".join(
+                    f"{k} = {level_label(v)}" for k, v in spec["where"].items()
+                )
+            sec.append(f"{head}: {r['summary'] or r.get('error', '')}")
+            sec.append(f"  - why: {spec.get('why', WHY[spec['test']])}")
+            for c in r["checks"]:
+                sec.append(f"  - {'✔' if c['passed'] else '✘'} {c['claim']}")
+        sec.append("")
+        for i, fig in enumerate(study.figures):
+            try:
+                path = _figure(exp, study, fig, frame, root, i)
+                sec += [f"![{study.name} {fig['kind']}]({path.relative_to(root).as_posix()})", ""]
+            except (ValueError, KeyError) as err:
+                sec += [f"_Figure {i} ({fig['kind']}) failed: {err}_", ""]
+        v = verdict(checks)
+        passed = sum(bool(c["passed"]) for c in checks)
+        sec += [
+            f"**Verdict: {v}**" + (f" ({passed} of {len(checks)} checks held)." if checks else "."),
+            "",
+        ]
+        if study.notes:
+            sec += [study.notes, ""]
+        sections += sec
+        all_results[study.name] = {"verdict": v, "analyses": results}
+        summary_rows.append(f"| {study.title} | {v} ({passed}/{len(checks)}) |")
+
+    head = [f"# Experiment `{exp.name}`" + (" (quick)" if exp.quick else ""), ""]
+    if exp.description:
+        head += [exp.description, ""]
+    if exp.source:
+        head += [f"Source document: `{exp.source}`.", ""]
+    head += [
+        f"Scenario `{exp.env}`"
+        + (
+            " with " + ", ".join(f"`{k}={v}`" for k, v in exp.env_config.items())
+            if exp.env_config
+            else ""
+        )
+        + f"; {exp.episodes} episodes per cell by default; tests at α = {exp.alpha}. "
+        "Generated by `stigmax experiment`; every number below comes from `results.csv` "
+        "(one row per episode).",
+        "",
+        "| study | verdict (checks held) |",
+        "|---|---|",
+        *summary_rows,
+        "",
+    ]
+    training = _training_lines(exp, root)
+    if training:
+        head += ["### Trained policies", "", *training, ""]
+    atomic_write_text(root / ANALYSIS_FILE, json.dumps(all_results, indent=2, default=float))
+    path = root / REPORT_FILE
+    atomic_write_text(path, "\n".join(head + sections) + "\n")
+    return path
