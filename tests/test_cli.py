@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import imageio.v3 as iio
+import pandas as pd
 import pytest
 
 from stigmax.cli import main, parse_overrides
@@ -63,25 +64,21 @@ DEMO_TINY = [
 ]  # fmt: skip
 
 
-def test_demo_trains_compares_and_writes_summary_metrics_and_video(tmp_path: Path) -> None:
+def test_demo_trains_compares_and_writes_report_figures_and_video(tmp_path: Path) -> None:
     config = str(Path(__file__).parents[1] / "configs/train/foraging.yaml")
     argv = ["demo", "--config", config, "--out", str(tmp_path), "--episodes", "2"]
     assert main([*argv, *DEMO_TINY]) == 0
-    summary = (tmp_path / "summary.md").read_text()
-    assert "| learned (greedy) |" in summary and "| rules, no pheromone |" in summary
-    assert "Welch p" in summary
+    report = (tmp_path / "report.md").read_text()
+    assert "## Learned vs rule-based vs random" in report and "**welch**" in report
+    assert "## The pheromone field on and off" in report
+    table = pd.read_csv(tmp_path / "results.csv")
+    assert set(table.policy) == {"mappo", "rules", "random"}
+    assert len(table) == 2 * (3 + 4)  # episodes x study cells
+    assert len(list((tmp_path / "figures").glob("*.png"))) == 4
     assert (tmp_path / "foraging_learned.mp4").stat().st_size > 0
-    assert (tmp_path / "train" / "config.yaml").is_file()
-    assert set(json.loads((tmp_path / "metrics.json").read_text())) == {
-        "learned (greedy)",
-        "learned (sampled)",
-        "learned (greedy), no pheromone",
-        "rules + pheromone",
-        "rules, no pheromone",
-        "random",
-    }
-    # A second demo reuses the finished run; new overrides for it are refused clearly.
-    assert main([*argv, "--set", "algo.epochs=2"]) == 2
+    assert (tmp_path / "train" / "mappo" / "seed0" / "config.yaml").is_file()
+    # A second demo reuses the finished run; a different training config for it is refused clearly.
+    assert main([*argv, *DEMO_TINY, "--set", "algo.epochs=2"]) == 2
 
 
 def test_bench_sim_tiny(tmp_path: Path) -> None:

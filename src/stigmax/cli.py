@@ -193,6 +193,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """Runs an experiment file: trainings, cells, the tidy table, analyses, figures and report."""
+    from stigmax.experiments import load, run_experiment
+
+    exp = load(args.file, quick=args.quick, overrides=parse_overrides(args.set))
+    out = (
+        Path(args.out)
+        if args.out
+        else Path("runs/experiments") / (exp.name + ("-quick" if args.quick else ""))
+    )
+    root = run_experiment(exp, out, executor=args.executor, address=args.address)
+    print(f"results: {root / 'results.csv'}\nreport:  {root / 'report.md'}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from stigmax import bench
 
@@ -209,80 +224,47 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job on defaults: train a foraging swarm, compare it with the baselines, report, video.
 
-    Training goes to ``OUT/train`` (a normal run directory); running the demo again reuses or resumes
-    that run instead of starting over.
+    The demo is the experiment ``configs/experiments/demo.yaml`` with its one training taken from
+    ``--config`` (and ``--set`` overrides): the training run goes to ``OUT/train/mappo/seed0``, the
+    tidy table, figures and ``report.md`` to ``OUT``. Running the demo again reuses or resumes the
+    run and every finished cell instead of starting over.
     """
-    from stigmax.evaluation import comparison_table, evaluate_entries
-    from stigmax.policies import make_policy
+    import dataclasses
+
+    from stigmax.experiments import load, run_experiment
+    from stigmax.experiments.spec import Training
     from stigmax.policies.learned import LearnedPolicy
-    from stigmax.train import is_run_dir, load_run, train
+    from stigmax.train import load_run
 
     out = Path(args.out)
-    run_dir = out / "train"
-    overrides = parse_overrides(args.set)
-    if is_run_dir(run_dir):
-        if overrides:
-            raise ValueError(
-                f"{run_dir} already holds the demo's training run; --set applies only to a new "
-                f"run: remove {run_dir} or choose another --out"
-            )
-        print(f"stigmax demo: continuing the training run in {run_dir}")
-        train(None, resume=run_dir)
-    else:
-        print(f"stigmax demo: training {args.config} into {run_dir}")
-        train(args.config, overrides, out=run_dir)
-    setup, ts = load_run(run_dir)
-    env, actor = setup.env, setup.trainer.actor
-    params = env.default_params
-    learned = LearnedPolicy(env, actor, ts.actor_params, deterministic=True)
-    rules = make_policy("rules", env)
-    entries = {
-        "learned (greedy)": (learned, params),
-        "learned (sampled)": (LearnedPolicy(env, actor, ts.actor_params, False), params),
-        # Does the learned swarm use stigmergy? The same policy with the field switched off.
-        "learned (greedy), no pheromone": (learned, env.replace_params(pheromone_enabled=False)),
-        "rules + pheromone": (rules, params),
-        "rules, no pheromone": (rules, env.replace_params(pheromone_enabled=False)),
-        "random": (make_policy("random", env), params),
-    }
-    import jax
-
-    print(
-        f"evaluating {len(entries)} swarms on the same {args.episodes} episodes (seed {args.seed})"
-    )
-    results = evaluate_entries(env, entries, jax.random.PRNGKey(args.seed), args.episodes)
-    payload = {
-        label: {
-            "episodes": {k: v.tolist() for k, v in metrics.items()},
-            "summary": {k: summarize(v) for k, v in metrics.items()},
-        }
-        for label, metrics in results.items()
-    }
-    atomic_write_text(out / "metrics.json", json.dumps(payload, indent=2))
-    lines = [
-        f"# stigmax demo: {setup.config['env']}",
-        "",
-        f"Recurrent MAPPO trained for {int(ts.update)} updates ({int(ts.env_steps):,} environment",
-        f"steps, run `{run_dir}`), then every swarm played the same {args.episodes} episodes",
-        "(team totals per episode; mean with a t-based 95% confidence interval; Welch's t-test",
-        "against the greedy learned swarm).",
-        "",
-        comparison_table(results, "food_delivered", reference="learned (greedy)"),
-        "",
-        "| swarm | pickups | deliveries/pickup | coverage | collisions |",
-        "|---|---:|---:|---:|---:|",
-    ]
-    for label, m in results.items():
-        lines.append(
-            f"| {label} | {m['pickups'].mean():.1f} | {m['deliveries_per_pickup'].mean():.2f} | "
-            f"{m['coverage'].mean():.2f} | {m['collisions'].mean():.1f} |"
+    exp = load(args.experiment, overrides={"episodes": args.episodes, "seed": args.seed})
+    if len(exp.training) != 1:
+        raise ValueError(
+            f"{args.experiment}: the demo trains exactly one policy, found {len(exp.training)}"
         )
-    atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
-    print("\n".join(lines[7:]))
+    ((name, training),) = exp.training.items()
+    training = Training(
+        name, args.config, {**training.set, **parse_overrides(args.set)}, training.seeds[:1],
+        training.factors,
+    )  # fmt: skip
+    exp = dataclasses.replace(exp, training={name: training})
+    print(f"stigmax demo: training {args.config} into {training.run_dir(out, training.seeds[0])}")
+    root = run_experiment(exp, out)
+    setup, ts = load_run(training.run_dir(out, training.seeds[0]))
+    env = setup.env
+    learned = LearnedPolicy(env, setup.trainer.actor, ts.actor_params, deterministic=True)
     video = record_video(
-        env, learned, args.seed, out / "foraging_learned.mp4", int(params.max_steps), fps=25
+        env,
+        learned,
+        args.seed,
+        out / "foraging_learned.mp4",
+        int(env.default_params.max_steps),
+        fps=25,
     )
-    print(f"summary: {out / 'summary.md'}\nmetrics: {out / 'metrics.json'}\nvideo:   {video}")
+    print(
+        f"report:  {root / 'report.md'}\nfigures: {root / 'figures'}\n"
+        f"results: {root / 'results.csv'}\nvideo:   {video}"
+    )
     return 0
 
 
@@ -327,6 +309,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-updates", type=int, help="stop after this many updates (resumable)")
     p.set_defaults(func=cmd_train)
 
+    p = sub.add_parser(
+        "experiment", help="run an experiment file: cells, statistics, figures, report"
+    )
+    p.add_argument(
+        "file", help="experiment YAML, e.g. configs/experiments/stigmergic_foraging.yaml"
+    )
+    p.add_argument("--executor", choices=["local", "ray"], default="local")
+    p.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--quick", action="store_true", help="the file's reduced version")
+    p.add_argument("--out", help="run folder (default runs/experiments/NAME[-quick]); resumes")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="episodes=N, seed=N, env_config.KEY=V or train.SECTION.KEY=V (repeatable)",
+    )
+    p.set_defaults(func=cmd_experiment)
+
     p = sub.add_parser("bench", help="benchmarks: sim")
     p.add_argument("what", choices=["sim"])
     p.add_argument("--env-id", default="foraging-v0")
@@ -338,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job: train, compare with the baselines, report")
     p.add_argument("--config", default="configs/train/foraging.yaml", help="train config")
+    p.add_argument(
+        "--experiment", default="configs/experiments/demo.yaml", help="the comparison to run"
+    )
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--seed", type=int, default=0, help="evaluation seed")
