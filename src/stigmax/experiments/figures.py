@@ -47,6 +47,21 @@ def _pretty(name: str) -> str:
     return name.replace("_", " ")
 
 
+def _label(ax: Any, x: str, metric: str, hue: str | None, grid: str) -> None:
+    ax.set_xlabel(_pretty(x))
+    ax.set_ylabel(_pretty(metric))
+    ax.grid(axis=grid, alpha=0.3)
+    if hue:
+        ax.legend(fontsize=8)
+
+
+def _finish(fig: Any, path: Path, title: str) -> Path:
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _levels(frame: Any, factor: str) -> list[str]:
     return list(dict.fromkeys(frame[factor].map(level_label)))
 
@@ -79,15 +94,8 @@ def bars(
                 label=None if h is None else f"{_pretty(hue)} {h}",
             )
         ax.set_xticks(np.arange(len(xs)), xs, rotation=20 if max(map(len, xs)) > 8 else 0)
-        ax.set_ylabel(_pretty(metric))
-        ax.set_xlabel(_pretty(x))
-        ax.grid(axis="y", alpha=0.3)
-        if hue:
-            ax.legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return _save(fig, path)
+        _label(ax, x, metric, hue, grid="y")
+    return _finish(fig, path, title)
 
 
 def lines(
@@ -106,15 +114,8 @@ def lines(
             half = np.array([s[1] for s in stats])
             ax.plot(xs, mean, marker="o", label=None if h is None else f"{_pretty(hue)} {h}")
             ax.fill_between(xs, mean - half, mean + half, alpha=0.2)
-        ax.set_xlabel(_pretty(x))
-        ax.set_ylabel(_pretty(metric))
-        ax.grid(alpha=0.3)
-        if hue:
-            ax.legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return _save(fig, path)
+        _label(ax, x, metric, hue, grid="both")
+    return _finish(fig, path, title)
 
 
 def paired(
