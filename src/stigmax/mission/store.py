@@ -1,0 +1,602 @@
+"""Durable store of a mission: the deposit log, telemetry, events and field snapshots.
+
+The promise: **nothing acknowledged is lost**. The server acks a deposit only after
+:meth:`MissionStore.log_deposit` returns, and that call returns only once the row is committed
+in SQLite with ``journal_mode=WAL`` and ``synchronous=FULL`` (the WAL is fsynced at every
+commit), so an acked deposit survives ``kill -9`` and power loss alike.
+
+What may be lost, by design:
+
+* **Telemetry** is committed in batches (every ``telemetry_batch`` rows or
+  ``telemetry_interval_s`` seconds, checked when telemetry arrives, and at every deposit, event,
+  :meth:`~MissionStore.flush` and :meth:`~MissionStore.close`): a crash may lose the last,
+  uncommitted batch. It is a log for replay and analysis, not state.
+* **Evaporation and diffusion** between the latest snapshot and the crash: the field is not
+  logged at every tick, only snapshotted now and then.
+
+Files (``<name>`` is ``path`` without its suffix)::
+
+    <name>.sqlite (+ -wal, -shm)   deposits, telemetry, events (see the schema below)
+    <name>.snapshots/snapshot-00000042.npz   the newest ``keep_snapshots`` (≥ 2) field snapshots
+
+Snapshots are written atomically: a temporary file in the snapshot directory, fsync,
+``os.replace`` onto the final name, fsync of the directory. Each holds the field, its tick, the
+id of the last deposit applied to it, and a SHA-256 of all three, so a truncated or corrupted
+file is detected on load and the previous one is used instead.
+
+Recovery (:meth:`MissionStore.recover`): the recovered field equals the latest good snapshot
+plus every deposit logged after it (``id > last_deposit_id``), re-applied in log order through
+the server's callback. Evaporation/diffusion of the ticks between the snapshot and the crash is
+lost, which is allowed; no acknowledged deposit is. The returned tick is the newest of the
+snapshot's tick and the replayed deposits' ticks; the server resumes after it.
+
+How the server is expected to use it: on a deposit, ``log_deposit`` (False means a resend of a
+deposit already logged: ack it again, do not apply it twice), then ack; apply logged deposits at
+the next field tick; every so often, right after a tick, ``save_snapshot(field, tick,
+store.last_deposit_id)`` while every logged deposit has been applied. After a ``reset`` control,
+snapshot the zeroed field at once so recovery does not bring back the deposits before it.
+
+Sequence numbers must be unique per robot for the whole mission (``UNIQUE(robot_id, seq)`` makes
+resends idempotent): a robot that reboots must not restart its counter at 0, or its new
+deposits would be taken for resends.
+
+One process writes a store; calls are serialised by a lock, so the server may call them from a
+worker thread (the fsync of a deposit commit takes milliseconds).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import json
+import logging
+import math
+import os
+import re
+import sqlite3
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Collection, Iterator, Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from stigmax._closing import Closing
+
+__all__ = [
+    "Event",
+    "MissionStore",
+    "Snapshot",
+    "StoredDeposit",
+    "TelemetryRecord",
+]
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+_SNAPSHOT_FORMAT = 1
+_SNAPSHOT_NAME = re.compile(r"snapshot-(\d{8,})\.npz")
+_TMP_PREFIX = ".snapshot-"
+_TMP_SUFFIX = ".tmp"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS deposits (
+    id        INTEGER PRIMARY KEY AUTOINCREMENT,  -- never reused: recovery relies on id order
+    robot_id  TEXT    NOT NULL,
+    seq       INTEGER NOT NULL,
+    tick      INTEGER NOT NULL,                   -- field tick the deposit is applied at
+    x         REAL    NOT NULL,                   -- m, arena frame
+    y         REAL    NOT NULL,
+    amount    REAL    NOT NULL,
+    wall_time REAL    NOT NULL,                   -- server time.time() when logged
+    UNIQUE (robot_id, seq)
+);
+CREATE INDEX IF NOT EXISTS deposits_tick ON deposits (tick);
+CREATE TABLE IF NOT EXISTS telemetry (
+    id        INTEGER PRIMARY KEY,
+    robot_id  TEXT    NOT NULL,
+    seq       INTEGER NOT NULL,
+    tick      INTEGER NOT NULL,                   -- field tick when received
+    t         REAL    NOT NULL,                   -- robot clock, s
+    x         REAL    NOT NULL,
+    y         REAL    NOT NULL,
+    heading   REAL    NOT NULL,                   -- rad
+    carrying  INTEGER NOT NULL,                   -- 0/1
+    v         REAL    NOT NULL,                   -- m/s
+    omega     REAL    NOT NULL,                   -- rad/s
+    wall_time REAL    NOT NULL
+);
+CREATE INDEX IF NOT EXISTS telemetry_tick ON telemetry (tick);
+CREATE TABLE IF NOT EXISTS events (
+    id        INTEGER PRIMARY KEY,
+    tick      INTEGER NOT NULL,
+    kind      TEXT    NOT NULL,                   -- connect, disconnect, error, control, ...
+    robot_id  TEXT,                               -- NULL for server or operator events
+    detail    TEXT    NOT NULL,                   -- JSON object
+    wall_time REAL    NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_tick ON events (tick);
+"""
+
+
+class StoredDeposit(NamedTuple):
+    """One row of the deposit log."""
+
+    id: int
+    robot_id: str
+    seq: int
+    tick: int
+    x: float
+    y: float
+    amount: float
+    wall_time: float
+
+
+class TelemetryRecord(NamedTuple):
+    """One telemetry sample as logged."""
+
+    id: int
+    robot_id: str
+    seq: int
+    tick: int
+    t: float
+    x: float
+    y: float
+    heading: float
+    carrying: bool
+    v: float
+    omega: float
+    wall_time: float
+
+
+class Event(NamedTuple):
+    """Something that happened: a connect, a disconnect, an error, a control, a snapshot."""
+
+    id: int
+    tick: int
+    kind: str
+    robot_id: str | None
+    detail: dict[str, Any]
+    wall_time: float
+
+
+class Snapshot(NamedTuple):
+    """A saved field: ``(field, tick, last_deposit_id)``."""
+
+    field: np.ndarray
+    tick: int
+    last_deposit_id: int
+
+
+Record = StoredDeposit | TelemetryRecord | Event
+_KINDS = ("event", "telemetry", "deposit")
+
+
+def _deposit(row: tuple[Any, ...]) -> StoredDeposit:
+    return StoredDeposit(*row)
+
+
+def _telemetry(row: tuple[Any, ...]) -> TelemetryRecord:
+    r = list(row)
+    r[8] = bool(r[8])
+    return TelemetryRecord(*r)
+
+
+def _event(row: tuple[Any, ...]) -> Event:
+    id_, tick, kind, robot_id, detail, wall_time = row
+    return Event(id_, tick, kind, robot_id, json.loads(detail), wall_time)
+
+
+_DEPOSIT_COLS = "id, robot_id, seq, tick, x, y, amount, wall_time"
+_TELEMETRY_COLS = "id, robot_id, seq, tick, t, x, y, heading, carrying, v, omega, wall_time"
+_TELEMETRY_INSERT_COLS = "robot_id, seq, tick, t, x, y, heading, carrying, v, omega, wall_time"
+_EVENT_COLS = "id, tick, kind, robot_id, detail, wall_time"
+
+
+def _require_finite(**values: float) -> None:
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Makes a rename or unlink in ``directory`` durable (POSIX: the entry lives in the dir)."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _checksum(field: np.ndarray, tick: int, last_deposit_id: int) -> np.ndarray:
+    h = hashlib.sha256()
+    h.update(f"{field.dtype.str}|{field.shape}|{tick}|{last_deposit_id}|".encode())
+    h.update(np.ascontiguousarray(field).tobytes())
+    return np.frombuffer(h.digest(), dtype=np.uint8)
+
+
+class MissionStore(Closing):
+    """SQLite log of a mission plus atomic field snapshots; see the module docstring.
+
+    ``path`` is the database file; snapshots go to ``snapshot_dir`` (default
+    ``<path without suffix>.snapshots``). ``clock`` (monotonic, for telemetry batching) and
+    ``wall_clock`` (the ``wall_time`` column) are injectable for tests.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        snapshot_dir: str | os.PathLike[str] | None = None,
+        keep_snapshots: int = 2,
+        telemetry_batch: int = 100,
+        telemetry_interval_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        if keep_snapshots < 2:
+            raise ValueError(f"keep_snapshots must be >= 2 (a fallback), got {keep_snapshots}")
+        if telemetry_batch < 1:
+            raise ValueError(f"telemetry_batch must be >= 1, got {telemetry_batch}")
+        self.path = Path(path)
+        self.snapshot_dir = (
+            Path(snapshot_dir)
+            if snapshot_dir is not None
+            else self.path.with_name(self.path.stem + ".snapshots")
+        )
+        self.keep_snapshots = keep_snapshots
+        self.telemetry_batch = telemetry_batch
+        self.telemetry_interval_s = telemetry_interval_s
+        self._clock = clock
+        self._wall_clock = wall_clock
+        self._lock = threading.RLock()
+        self._pending_telemetry = 0
+        self._batch_started = 0.0
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.snapshot_dir.mkdir(parents=True, exist_ok=True)
+        self._remove_temp_files()
+        # isolation_level=None: no implicit transactions, so every commit point is explicit here.
+        conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        try:
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            if version not in (0, SCHEMA_VERSION):  # before touching a foreign database
+                raise RuntimeError(
+                    f"{self.path}: schema version {version}, this code reads {SCHEMA_VERSION}"
+                )
+            mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode!r})")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA busy_timeout=5000")
+            conn.executescript(_SCHEMA)
+            conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        except BaseException:
+            conn.close()
+            raise
+        self._conn: sqlite3.Connection | None = conn
+
+    # ------------------------------------------------------------------ connection plumbing
+
+    @property
+    def conn(self) -> sqlite3.Connection:
+        """The open connection; raises once the store is closed."""
+        if self._conn is None:
+            raise RuntimeError(f"mission store {self.path} is closed")
+        return self._conn
+
+    def _commit(self) -> None:
+        """Commits the open transaction (pending telemetry and whatever joined it)."""
+        conn = self.conn
+        if conn.in_transaction:
+            try:
+                conn.execute("COMMIT")
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+        self._pending_telemetry = 0
+
+    def flush(self) -> None:
+        """Commits pending telemetry now (the server may call it at every tick)."""
+        with self._lock:
+            self._commit()
+
+    def close(self) -> None:
+        """Commits pending telemetry and closes the database; a second call does nothing."""
+        with self._lock:
+            if self._conn is None:
+                return
+            try:
+                self._commit()
+            finally:
+                self._conn.close()
+                self._conn = None
+
+    # ------------------------------------------------------------------ writing
+
+    def log_deposit(
+        self, robot_id: str, seq: int, tick: int, x: float, y: float, amount: float
+    ) -> bool:
+        """Logs a deposit durably; False if ``(robot_id, seq)`` was logged before (a resend).
+
+        When this returns, the row is committed with ``synchronous=FULL``: the server may ack.
+        A resend keeps the first copy, whatever the new values.
+        """
+        _require_finite(x=x, y=y, amount=amount)
+        with self._lock:
+            cur = self.conn.execute(
+                "INSERT OR IGNORE INTO deposits (robot_id, seq, tick, x, y, amount, wall_time) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (robot_id, seq, tick, float(x), float(y), float(amount), self._wall_clock()),
+            )
+            inserted = cur.rowcount == 1
+            self._commit()  # joins pending telemetry, if any; else the INSERT autocommitted
+        return inserted
+
+    @property
+    def last_deposit_id(self) -> int:
+        """Id of the newest logged deposit (0 if none): what a snapshot taken now includes."""
+        with self._lock:
+            row = self.conn.execute("SELECT MAX(id) FROM deposits").fetchone()
+        return int(row[0] or 0)
+
+    def log_telemetry(
+        self,
+        robot_id: str,
+        tick: int,
+        *,
+        seq: int,
+        t: float,
+        x: float,
+        y: float,
+        heading: float,
+        carrying: bool,
+        v: float,
+        omega: float,
+    ) -> None:
+        """Logs a telemetry sample; committed in batches (a crash may lose the last batch)."""
+        with self._lock:
+            conn = self.conn
+            if not conn.in_transaction:
+                conn.execute("BEGIN")
+                self._batch_started = self._clock()
+            conn.execute(
+                f"INSERT INTO telemetry ({_TELEMETRY_INSERT_COLS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    robot_id,
+                    seq,
+                    tick,
+                    t,
+                    x,
+                    y,
+                    heading,
+                    int(bool(carrying)),
+                    v,
+                    omega,
+                    self._wall_clock(),
+                ),
+            )
+            self._pending_telemetry += 1
+            if (
+                self._pending_telemetry >= self.telemetry_batch
+                or self._clock() - self._batch_started >= self.telemetry_interval_s
+            ):
+                self._commit()
+
+    def log_event(
+        self,
+        tick: int,
+        kind: str,
+        robot_id: str | None = None,
+        detail: Mapping[str, Any] | None = None,
+    ) -> None:
+        """Logs an event durably (it also commits pending telemetry); detail must be JSON."""
+        text = json.dumps(dict(detail or {}), allow_nan=False, sort_keys=True)
+        with self._lock:
+            self.conn.execute(
+                "INSERT INTO events (tick, kind, robot_id, detail, wall_time) "
+                "VALUES (?, ?, ?, ?, ?)",
+                (tick, kind, robot_id, text, self._wall_clock()),
+            )
+            self._commit()
+
+    # ------------------------------------------------------------------ reading
+
+    def deposits_since(self, tick: int) -> list[StoredDeposit]:
+        """Deposits applied at ``tick`` or later, in log (id) order."""
+        with self._lock:
+            rows = self.conn.execute(
+                f"SELECT {_DEPOSIT_COLS} FROM deposits WHERE tick >= ? ORDER BY id", (tick,)
+            ).fetchall()
+        return [_deposit(r) for r in rows]
+
+    def deposits_after(self, deposit_id: int) -> list[StoredDeposit]:
+        """Deposits with ``id > deposit_id``, in log order: those a snapshot does not hold."""
+        with self._lock:
+            rows = self.conn.execute(
+                f"SELECT {_DEPOSIT_COLS} FROM deposits WHERE id > ? ORDER BY id", (deposit_id,)
+            ).fetchall()
+        return [_deposit(r) for r in rows]
+
+    def events(
+        self,
+        *,
+        kind: str | None = None,
+        robot_id: str | None = None,
+        since_tick: int | None = None,
+    ) -> list[Event]:
+        """Logged events, filtered, in (tick, logging) order."""
+        where, args = [], []
+        for column, value in (("kind", kind), ("robot_id", robot_id)):
+            if value is not None:
+                where.append(f"{column} = ?")
+                args.append(value)
+        if since_tick is not None:
+            where.append("tick >= ?")
+            args.append(since_tick)
+        clause = f" WHERE {' AND '.join(where)}" if where else ""
+        with self._lock:
+            rows = self.conn.execute(
+                f"SELECT {_EVENT_COLS} FROM events{clause} ORDER BY tick, wall_time, id", args
+            ).fetchall()
+        return [_event(r) for r in rows]
+
+    def replay(
+        self,
+        start_tick: int = 0,
+        end_tick: int | None = None,
+        *,
+        kinds: Collection[str] = _KINDS,
+    ) -> Iterator[Record]:
+        """Everything logged with ``start_tick <= tick <= end_tick``, merged in tick order.
+
+        Within a tick, records come in logging (wall-clock) order. ``kinds`` picks among
+        ``"event"``, ``"telemetry"`` and ``"deposit"``. Pending telemetry is committed first;
+        the rows are streamed from a separate read-only connection (WAL readers do not block
+        the writer), so a long replay neither holds the lock nor loads the mission in memory.
+        """
+        bad = set(kinds) - set(_KINDS)
+        if bad:
+            raise ValueError(f"unknown kinds {sorted(bad)}; allowed: {list(_KINDS)}")
+        self.flush()
+        hi = end_tick if end_tick is not None else 2**63 - 1
+        return self._replay(start_tick, hi, tuple(kinds))
+
+    def _replay(self, lo: int, hi: int, kinds: tuple[str, ...]) -> Iterator[Record]:
+        reader = sqlite3.connect(
+            f"{self.path.resolve().as_uri()}?mode=ro", uri=True, check_same_thread=False
+        )
+        try:
+            sources = {
+                "event": ("events", _EVENT_COLS, _event),
+                "telemetry": ("telemetry", _TELEMETRY_COLS, _telemetry),
+                "deposit": ("deposits", _DEPOSIT_COLS, _deposit),
+            }
+            streams = []
+            for kind in kinds:
+                table, cols, make = sources[kind]
+                cur = reader.execute(
+                    f"SELECT {cols} FROM {table} WHERE tick BETWEEN ? AND ? "
+                    "ORDER BY tick, wall_time, id",
+                    (lo, hi),
+                )
+                streams.append(map(make, cur))
+            yield from heapq.merge(*streams, key=lambda r: (r.tick, r.wall_time))
+        finally:
+            reader.close()
+
+    # ------------------------------------------------------------------ snapshots
+
+    def _snapshot_files(self) -> list[tuple[int, Path]]:
+        """(number, path) of every snapshot-named file, oldest first, good or not."""
+        found = []
+        for p in self.snapshot_dir.iterdir():
+            m = _SNAPSHOT_NAME.fullmatch(p.name)
+            if m:
+                found.append((int(m.group(1)), p))
+        return sorted(found)
+
+    def _remove_temp_files(self) -> None:
+        """Leftovers of a save interrupted by a crash: never renamed, so never a snapshot."""
+        for p in self.snapshot_dir.glob(f"{_TMP_PREFIX}*{_TMP_SUFFIX}"):
+            p.unlink(missing_ok=True)
+
+    def save_snapshot(self, field: np.ndarray, tick: int, last_deposit_id: int) -> Path:
+        """Writes the field atomically and keeps only the newest ``keep_snapshots`` files.
+
+        ``last_deposit_id``: the id of the last deposit already applied to ``field``; recovery
+        re-applies only later ones. Returns the snapshot's path.
+        """
+        arr = np.asarray(field)
+        if arr.dtype.kind not in "biuf":
+            raise TypeError(f"field must be a numeric array, got dtype {arr.dtype}")
+        tick, last_deposit_id = int(tick), int(last_deposit_id)
+        with self._lock:
+            files = self._snapshot_files()
+            number = files[-1][0] + 1 if files else 1
+            final = self.snapshot_dir / f"snapshot-{number:08d}.npz"
+            fd, tmp_name = tempfile.mkstemp(
+                prefix=_TMP_PREFIX, suffix=_TMP_SUFFIX, dir=self.snapshot_dir
+            )
+            tmp = Path(tmp_name)
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    np.savez(
+                        f,
+                        field=arr,
+                        tick=np.int64(tick),
+                        last_deposit_id=np.int64(last_deposit_id),
+                        format=np.int64(_SNAPSHOT_FORMAT),
+                        checksum=_checksum(arr, tick, last_deposit_id),
+                    )
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, final)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            _fsync_dir(self.snapshot_dir)
+            for _, old in self._snapshot_files()[: -self.keep_snapshots]:
+                old.unlink(missing_ok=True)
+            _fsync_dir(self.snapshot_dir)
+            self.log_event(
+                tick, "snapshot", detail={"file": final.name, "last_deposit_id": last_deposit_id}
+            )
+        return final
+
+    @staticmethod
+    def read_snapshot(path: Path) -> Snapshot:
+        """Reads and verifies one snapshot file; raises ValueError if it is unusable."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                field = np.array(z["field"])
+                tick = int(z["tick"])
+                last_id = int(z["last_deposit_id"])
+                fmt = int(z["format"])
+                checksum = np.array(z["checksum"])
+        except Exception as e:  # a damaged zip fails in many ways (BadZipFile, EOFError, ...)
+            raise ValueError(f"{path}: unreadable snapshot ({type(e).__name__}: {e})") from e
+        if fmt != _SNAPSHOT_FORMAT:
+            raise ValueError(f"{path}: snapshot format {fmt}, this code reads {_SNAPSHOT_FORMAT}")
+        if not np.array_equal(checksum, _checksum(field, tick, last_id)):
+            raise ValueError(f"{path}: snapshot checksum mismatch")
+        return Snapshot(field, tick, last_id)
+
+    def load_latest(self) -> Snapshot | None:
+        """The newest snapshot that reads back intact, or None; damaged ones are skipped."""
+        for _, path in reversed(self._snapshot_files()):
+            try:
+                return self.read_snapshot(path)
+            except ValueError as e:
+                log.warning("skipping damaged snapshot: %s", e)
+        return None
+
+    def recover(
+        self,
+        apply_deposit: Callable[[np.ndarray, StoredDeposit], np.ndarray | None],
+        initial_field: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, int]:
+        """The field after a restart: latest good snapshot + every later deposit, in order.
+
+        ``apply_deposit(field, deposit)`` adds one deposit; it returns the new field or None
+        when it changed ``field`` in place. Without any good snapshot, the replay starts from
+        ``initial_field`` (a copy; required then) at tick 0 with every logged deposit. Returns
+        ``(field, tick)``, tick being the newest of the snapshot's and the deposits' ticks.
+        """
+        snap = self.load_latest()
+        if snap is None:
+            if initial_field is None:
+                raise ValueError("no usable snapshot: pass initial_field to replay the whole log")
+            field, tick, last_id = np.array(initial_field, copy=True), 0, 0
+        else:
+            field, tick, last_id = snap
+        for deposit in self.deposits_after(last_id):
+            out = apply_deposit(field, deposit)
+            if out is not None:
+                field = out
+            tick = max(tick, deposit.tick)
+        return field, tick

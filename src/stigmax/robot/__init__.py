@@ -1,0 +1,1 @@
+"""Robot-side code: the serial link to the microcontroller and its simulator."""
