@@ -87,7 +87,10 @@ def tiny_raw(**changes: Any) -> dict[str, Any]:
             "reference",
         ),
         (lambda r: r.update(episodes=0), "episodes"),
-        (lambda r: r["studies"][1]["factors"]["condition"].update(bad={"sensor_noise": -1}), "noise"),
+        (
+            lambda r: r["studies"][1]["factors"]["condition"].update(bad={"sensor_noise": -1}),
+            "noise",
+        ),
         (lambda r: r["studies"].append(copy.deepcopy(r["studies"][0])), "unique 'name'"),
         (lambda r: r.update(training={"t": {"config": "nope.yaml"}}), "nope.yaml"),
     ],
@@ -208,13 +211,17 @@ def test_spearman_by_level_and_anova_expectation() -> None:
         ]
     )
     r = run_analysis(
-        frame, {"test": "spearman", "metric": "m", "x": "size", "by": "pher", "expect": "positive"}, 0.05
+        frame,
+        {"test": "spearman", "metric": "m", "x": "size", "by": "pher", "expect": "positive"},
+        0.05,
     )
     assert set(r["result"]) == {"all", "pher=on", "pher=off"}
     assert r["result"]["pher=on"]["rho"] > r["result"]["pher=off"]["rho"]
     assert r["checks"][0]["passed"]
     a = run_analysis(
-        frame, {"test": "anova1", "metric": "m", "factor": "pher", "expect": "not significant"}, 0.05
+        frame,
+        {"test": "anova1", "metric": "m", "factor": "pher", "expect": "not significant"},
+        0.05,
     )
     assert not a["checks"][0]["passed"] and a["result"]["eta_squared"] > 0
 
@@ -292,7 +299,9 @@ def test_ray_executor_gives_the_local_results(tmp_path: Path) -> None:
     pd.testing.assert_frame_equal(a, b)
 
 
-def test_cli_experiment_rejects_a_bad_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_experiment_rejects_a_bad_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from stigmax.cli import main
 
     path = tmp_path / "bad.yaml"
@@ -328,6 +337,8 @@ def test_the_foraging_study_quick_on_a_tiny_budget(tmp_path: Path) -> None:
     report = (tmp_path / "report.md").read_text()
     assert report.count("**Verdict:") == 7
     assert "### Trained policies" in report
-    assert len(list((tmp_path / "figures").glob("*.png"))) == sum(len(s.figures) for s in exp.studies)
+    assert len(list((tmp_path / "figures").glob("*.png"))) == sum(
+        len(s.figures) for s in exp.studies
+    )
     for name in exp.training:
         assert (tmp_path / "train" / name / "seed0" / "checkpoints").is_dir()

@@ -233,9 +233,18 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
         for level, part in frame.groupby(frame[spec["factor"]].map(level_label), sort=False):
             seeds = part["train_seed"].fillna(-1)
             scores = {str(s): g[metric].to_numpy(np.float64) for s, g in part.groupby(seeds)}
-            result[str(level)] = {**stats.iqm_bootstrap_ci(scores), "seeds": len(scores)}
+            result[str(level)] = {
+                **stats.iqm_bootstrap_ci(scores),
+                "seeds": len(scores),
+                "seed_means": {k: float(v.mean()) for k, v in scores.items()},
+            }
         summary = "; ".join(
-            f"{k}: IQM {v['iqm']:.3g} [{v['ci_low']:.3g}, {v['ci_high']:.3g}] ({v['seeds']} seeds)"
+            f"{k}: IQM {v['iqm']:.3g} [{v['ci_low']:.3g}, {v['ci_high']:.3g}]"
+            + (
+                f" (seed means {', '.join(f'{m:.3g}' for m in v['seed_means'].values())})"
+                if v["seeds"] > 1
+                else ""
+            )
             for k, v in result.items()
         )
     else:  # pragma: no cover - the spec parser rejects unknown tests
