@@ -342,3 +342,55 @@ def test_the_foraging_study_quick_on_a_tiny_budget(tmp_path: Path) -> None:
     )
     for name in exp.training:
         assert (tmp_path / "train" / name / "seed0" / "checkpoints").is_dir()
+
+
+def test_select_takes_level_lists_and_keeps_untrained_rows_for_train_seed() -> None:
+    from stigmax.experiments.analysis import select
+
+    frame = pd.DataFrame(
+        {
+            "policy": ["ppo", "ppo", "ppo", "rules"],
+            "train_seed": [0, 1, 2, None],
+            "pheromone": [True, False, True, True],
+        }
+    )
+    kept = select(frame, {"train_seed": [0, 1]})
+    assert list(kept.policy) == ["ppo", "ppo", "rules"]
+    assert list(select(frame, {"pheromone": "on"}).train_seed.fillna(-1)) == [0, 2, -1]
+    with pytest.raises(ValueError, match="bogus"):
+        raw = tiny_raw()
+        raw["studies"][0]["analyses"][0]["bogus"] = 1
+        parse(raw)
+
+
+def test_sensitivity_checks_are_reported_apart_from_the_verdict(tmp_path: Path) -> None:
+    from stigmax.experiments.report import write_report
+
+    raw = tiny_raw()
+    raw["studies"] = raw["studies"][:1]
+    spec = {"test": "welch", "metric": "coverage", "factor": "policy", "reference": "rules"}
+    raw["studies"][0]["analyses"] = [
+        spec | {"expect": {"random": "lower"}},
+        spec | {"expect": {"random": "higher"}, "sensitivity": "a subset"},
+    ]
+    raw["studies"][0]["figures"] = []
+    exp = parse(raw)
+    cells = exp.study_cells()
+    rng = np.random.default_rng(0)
+    table = pd.DataFrame(
+        [
+            {"study": sc.study, "cell": sc.cell.cell_id, "policy": sc.labels["policy"]}
+            | {
+                "train_seed": None,
+                "episode": i,
+                "food_delivered": 0.0,
+                "coverage": (1.0 if sc.labels["policy"] == "rules" else 0.0) + rng.normal(0, 0.1),
+            }
+            for sc in cells
+            for i in range(10)
+        ]
+    )
+    report = write_report(exp, tmp_path, table).read_text()
+    assert "**Verdict: reproduced** (1 of 1 checks held)." in report
+    assert "Sensitivity analysis (a subset): not reproduced (0 of 1 checks held)" in report
+    assert "| policies | reproduced (1/1) | not reproduced (0/1) |" in report

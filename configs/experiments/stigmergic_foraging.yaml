@@ -65,6 +65,20 @@ studies:
         reference: mappo
         expect: {rules: lower}
       - {test: iqm, metric: food_delivered, factor: policy}
+      - test: welch
+        metric: food_delivered
+        factor: policy
+        reference: mappo
+        where: {train_seed: [0, 1]}
+        expect: {rules: lower, random: lower}
+        sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"
+      - test: welch
+        metric: deliveries_per_pickup
+        factor: policy
+        reference: mappo
+        where: {train_seed: [0, 1]}
+        expect: {rules: lower}
+        sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"
     figures:
       - {kind: bars, metrics: [food_delivered, pickups, deliveries_per_pickup], x: policy}
 
@@ -86,6 +100,12 @@ studies:
         factors: [pheromone, swarm_size]
         expect: {pheromone: significant, "pheromone:swarm_size": not significant}
       - {test: spearman, metric: food_delivered, x: swarm_size, by: pheromone, expect: positive}
+      - test: anova2
+        metric: food_delivered
+        factors: [pheromone, swarm_size]
+        where: {train_seed: [0, 1]}
+        expect: {pheromone: significant, "pheromone:swarm_size": not significant}
+        sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"
     figures:
       - {kind: lines, metrics: [food_delivered], x: swarm_size, hue: pheromone}
 
@@ -129,6 +149,16 @@ studies:
         reference: nominal
         expect: {agent loss: lower, obstacles: lower, sensor noise: same}
       - {test: welch, metric: food_delivered, factor: condition, reference: nominal}
+      - {test: iqm, metric: food_delivered, factor: condition}
+      - {test: anova1, metric: food_delivered, factor: condition, where: {train_seed: [0, 1]}, expect: not significant, sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"}
+      - {test: anova1, metric: coverage, factor: condition, where: {train_seed: [0, 1]}, expect: significant, sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"}
+      - test: welch
+        metric: coverage
+        factor: condition
+        reference: nominal
+        where: {train_seed: [0, 1]}
+        expect: {agent loss: lower, obstacles: lower, sensor noise: same}
+        sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"
     figures:
       - {kind: bars, metrics: [food_delivered, coverage], x: condition}
     notes: >
@@ -177,6 +207,21 @@ studies:
         where: {pheromone: off}
         expect: {mappo_no_pheromone: lower}
       - {test: anova2, metric: food_delivered, factors: [train_pheromone, pheromone]}
+      - {test: iqm, metric: food_delivered, factor: policy, where: {pheromone: off}}
+      - test: welch
+        metric: food_delivered
+        factor: pheromone
+        reference: on
+        where: {policy: mappo, train_seed: [0, 1]}
+        expect: {off: same}
+        sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"
+      - test: welch
+        metric: food_delivered
+        factor: policy
+        reference: mappo
+        where: {pheromone: off, train_seed: [0, 1]}
+        expect: {mappo_no_pheromone: lower}
+        sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"
     figures:
       - {kind: bars, metrics: [food_delivered], x: policy, hue: pheromone}
 
@@ -194,6 +239,7 @@ studies:
       - {test: wilcoxon, metric: food_delivered, factor: policy, a: mappo_curriculum, b: mappo, expect: higher}
       - {test: welch, metric: food_delivered, factor: policy, reference: mappo_curriculum, expect: {mappo: lower}}
       - {test: iqm, metric: food_delivered, factor: policy}
+      - {test: wilcoxon, metric: food_delivered, factor: policy, a: mappo_curriculum, b: mappo, where: {train_seed: [0, 1]}, expect: higher, sensitivity: "training seeds 0 and 1: seed 2 of both direct trainings collapsed to standing still, 0 items in every training evaluation"}
     figures:
       - {kind: bars, metrics: [food_delivered, deliveries_per_pickup], x: policy}
       - {kind: training, trainings: [mappo_curriculum, mappo], metric: eval/food_delivered}

@@ -52,9 +52,15 @@ WHY = {
 
 
 def select(frame: Any, where: Mapping[str, Any] | None) -> Any:
-    """The rows whose factors have the given levels (compared as labels: on/off, 5 == 5.0)."""
+    """The rows whose factors have the given level, or one of a list of levels (compared as labels:
+    on/off, 5 == 5.0). ``train_seed`` filters trained policies only: rows of scripted policies,
+    which have no training seed, are kept."""
     for factor, level in (where or {}).items():
-        frame = frame[frame[factor].map(level_label) == level_label(level)]
+        wanted = [level_label(v) for v in (level if isinstance(level, list) else [level])]
+        keep = frame[factor].map(level_label).isin(wanted)
+        if factor == "train_seed":
+            keep |= frame[factor].isna()
+        frame = frame[keep]
     return frame
 
 
@@ -63,6 +69,16 @@ def _groups(frame: Any, metric: str, factor: str) -> dict[str, np.ndarray]:
     for value, part in frame.groupby(frame[factor].map(level_label), sort=False):
         out[str(value)] = part[metric].to_numpy(np.float64)
     return out
+
+
+def _effect_claim(term: str, want: str, metric: str) -> str:
+    kind = "no significant" if want == "not significant" else "a significant"
+    return f"{term} has {kind} effect on {metric}"
+
+
+def _order_claim(metric: str, level: str, want: str, ref: str) -> str:
+    relation = "does not differ from" if want == "same" else f"is {want} than"
+    return f"{metric}: {level} {relation} {ref}"
 
 
 def _sig(p: float, alpha: float) -> bool:
@@ -103,7 +119,7 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
             got = _sig(r["p"], alpha)
             checks.append(
                 {
-                    "claim": f"{spec['factor']} has a {expect} effect on {metric}",
+                    "claim": _effect_claim(spec["factor"], str(expect), metric),
                     "passed": got == want,
                 }
             )
@@ -127,7 +143,7 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
             got = _sig(r2[term]["p"], alpha)
             checks.append(
                 {
-                    "claim": f"{term} has a {want} effect on {metric}",
+                    "claim": _effect_claim(term, str(want), metric),
                     "passed": got == (str(want) == "significant"),
                 }
             )
@@ -158,7 +174,7 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
                 )
             got = _direction(raw[level]["mean_diff"], adjusted[level], alpha)
             checks.append(
-                {"claim": f"{metric}: {level} is {want} than {ref}", "passed": got == str(want)}
+                {"claim": _order_claim(metric, level, str(want), ref), "passed": got == str(want)}
             )
     elif test == "wilcoxon":
         factor = spec["factor"]
@@ -193,7 +209,7 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
             got = _direction(r["mean_diff"], r["p"], alpha)
             checks.append(
                 {
-                    "claim": f"{metric}: {la} is {expect} than {lb} (paired)",
+                    "claim": _order_claim(metric, la, str(expect), lb) + " (paired)",
                     "passed": got == str(expect),
                 }
             )

@@ -63,6 +63,8 @@ STUDY_KEYS += ("figures", "episodes", "notes")
 QUICK_KEYS = ("episodes", "training_seeds", "training_set", "levels", "studies")
 TESTS = ("anova1", "anova2", "welch", "wilcoxon", "spearman", "iqm")
 FIGURE_KINDS = ("bars", "lines", "paired", "training")
+ANALYSIS_KEYS = ("test", "metric", "factor", "factors", "x", "by", "where", "reference", "a", "b")
+ANALYSIS_KEYS += ("pair_on", "expect", "why", "sensitivity")
 
 
 def level_label(value: Any) -> str:
@@ -476,6 +478,7 @@ def _check_analysis(a: Any, where: str, factors: set[str]) -> dict[str, Any]:
     test = a.get("test")
     if test not in TESTS:
         raise ValueError(f"{where}.test = {test!r}; allowed: {', '.join(TESTS)}")
+    _check_keys(a, ANALYSIS_KEYS, where)
     if "metric" not in a:
         raise ValueError(f"{where}: 'metric' is required")
     wanted = list(a.get("factors") or []) + [a[k] for k in ("factor", "x", "by") if k in a]
