@@ -111,3 +111,8 @@ def test_train_rejects_bad_config_with_a_clear_message(
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="give a CONFIG file or --resume RUN"):
         main(["train"])
+
+
+def test_mission_control_is_reachable_from_the_cli(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["mission-control", "--port", "99999"]) == 2
+    assert "port" in capsys.readouterr().err

@@ -327,6 +327,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_experiment)
 
+    # Listed for `stigmax --help`; main() hands its arguments to stigmax.mission.server's own parser.
+    sub.add_parser(
+        "mission-control", help="serve the shared pheromone field to robots, with a live dashboard"
+    )
+
     p = sub.add_parser("bench", help="benchmarks: sim")
     p.add_argument("what", choices=["sim"])
     p.add_argument("--env-id", default="foraging-v0")
@@ -352,6 +357,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["mission-control"]:
+        from stigmax.mission.server import main_mission_control
+
+        return int(main_mission_control(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     from stigmax.jaxcache import enable_compilation_cache
 

@@ -1,0 +1,367 @@
+"""A small asyncio robot client of Mission Control, for tests, simulated robots and real robots.
+
+What it guarantees a robot program:
+
+* **Deposits are never lost by the link.** :meth:`RobotClient.deposit` keeps every deposit until
+  its :class:`~stigmax.mission.messages.Ack` arrives and resends the un-acked ones, with their
+  original ``seq``, after every reconnect; the server stores one copy per ``(robot_id, seq)``,
+  so a deposit that was logged but whose ack was lost is acked again, not applied twice.
+* **Sequence numbers never repeat**, also across reboots: the counter starts from the wall clock
+  in microseconds (``seq_start`` overrides it), as the protocol asks.
+* **It reconnects by itself** after a dropped link, with exponential backoff; telemetry sent
+  while disconnected is dropped (it is a live signal, the next sample replaces it), deposits
+  wait. A refused hello (wrong token) is final: no retry storm, :attr:`RobotClient.failure` says
+  why.
+* A newer connection with the same robot id replaces this one (close code
+  :data:`REPLACED_CLOSE_CODE`); the replaced client stops instead of fighting back.
+* :attr:`RobotClient.latest_patch` is the newest patch; older ones are not queued.
+
+The client does not enforce the server's limits beyond finiteness and the arena bounds learned
+from the welcome: the server's :class:`~stigmax.mission.messages.Error` replies (kept in
+:attr:`RobotClient.errors`) say what it refused.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Mapping
+from types import TracebackType
+from typing import Any
+
+import websockets
+from websockets.asyncio.client import ClientConnection
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+
+from stigmax.mission.messages import (
+    PROTOCOL_VERSION,
+    Ack,
+    Bye,
+    Deposit,
+    Error,
+    Hello,
+    MessageError,
+    Patch,
+    PatchRequest,
+    Telemetry,
+    Welcome,
+    decode_server_message,
+    encode,
+)
+
+__all__ = ["REPLACED_CLOSE_CODE", "AuthenticationError", "RobotClient"]
+
+log = logging.getLogger(__name__)
+
+REPLACED_CLOSE_CODE = 4001
+"""WebSocket close code the server uses when a newer connection took over this robot id.
+
+A client closed with it does not reconnect: the other connection is alive (another process with
+the same id, or this robot's own newer link), and reconnecting would make the two evict each
+other forever.
+"""
+
+
+class AuthenticationError(ConnectionError):
+    """The server refused the hello (``code``: unauthenticated, unsupported_protocol, ...)."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class RobotClient:
+    """One robot's link to Mission Control.
+
+    ``url`` is the robot endpoint (:attr:`MissionControl.url`, ``ws://host:port/robot``).
+    Use ``async with RobotClient(...) as robot:`` or :meth:`connect` / :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        robot_id: str,
+        token: str,
+        *,
+        seq_start: int | None = None,
+        reconnect: bool = True,
+        min_backoff_s: float = 0.05,
+        max_backoff_s: float = 2.0,
+        open_timeout_s: float = 5.0,
+        max_errors_kept: int = 256,
+    ) -> None:
+        self.url = url
+        self.robot_id = robot_id
+        self._token = token
+        self.reconnect = reconnect
+        self.min_backoff_s = min_backoff_s
+        self.max_backoff_s = max_backoff_s
+        self.open_timeout_s = open_timeout_s
+        self._seq = int(seq_start) if seq_start is not None else time.time_ns() // 1000
+        self._ws: ClientConnection | None = None
+        self._unacked: dict[int, Deposit] = {}
+        self._all_acked = asyncio.Event()
+        self._all_acked.set()
+        self._patch_event = asyncio.Event()
+        self._connected = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._closing = False
+        self.latest_patch: Patch | None = None
+        """The newest patch received (None before the first)."""
+        self.welcome: Welcome | None = None
+        """The server's welcome of the current (or last) connection."""
+        self.errors: deque[Error] = deque(maxlen=max_errors_kept)
+        """The server's latest Error replies, oldest first."""
+        self.failure: BaseException | None = None
+        """Why the client gave up reconnecting (a refused hello), or None."""
+        self.connections = 0
+        """Successful connections so far (1 + reconnects)."""
+        self.acked = 0
+        """Acks received (resent deposits may be acked more than once)."""
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def connected(self) -> bool:
+        """Whether a welcomed connection is up right now."""
+        return self._ws is not None
+
+    @property
+    def connection(self) -> ClientConnection | None:
+        """The current WebSocket (tests use it to cut the link), or None."""
+        return self._ws
+
+    @property
+    def unacked(self) -> Mapping[int, Deposit]:
+        """Deposits sent (or waiting to be sent) and not acknowledged yet, by seq."""
+        return dict(self._unacked)
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> RobotClient:
+        await self.connect()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    async def connect(self) -> Welcome:
+        """Opens the link, authenticates and starts the receive/reconnect task.
+
+        Raises :class:`AuthenticationError` when the hello is refused and ``OSError`` /
+        ``websockets`` errors when the server cannot be reached (no retry for the first
+        connection, so a wrong URL fails fast).
+        """
+        if self._task is not None:
+            raise RuntimeError("RobotClient.connect() was already called")
+        self._closing = False
+        welcome = await self._open()
+        self._task = asyncio.create_task(self._run(), name=f"robot-client-{self.robot_id}")
+        return welcome
+
+    async def close(self) -> None:
+        """Says bye and closes; un-acked deposits stay in :attr:`unacked`."""
+        self._closing = True
+        ws = self._ws
+        self._ws = None
+        self._connected.clear()
+        if ws is not None:
+            with contextlib.suppress(ConnectionClosed, OSError):
+                await ws.send(encode(Bye()), text=True)
+            with contextlib.suppress(ConnectionClosed, OSError):
+                await ws.close()
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    async def _open(self) -> Welcome:
+        """One connection attempt: connect, hello, welcome, resend un-acked deposits."""
+        ws = await websockets.connect(self.url, open_timeout=self.open_timeout_s, max_size=2**22)
+        try:
+            hello = Hello(robot_id=self.robot_id, token=self._token, protocol=PROTOCOL_VERSION)
+            await ws.send(encode(hello), text=True)
+            while True:
+                raw = await asyncio.wait_for(ws.recv(), self.open_timeout_s)
+                msg = decode_server_message(raw)
+                if isinstance(msg, Welcome):
+                    break
+                if isinstance(msg, Error):
+                    self.errors.append(msg)
+                    raise AuthenticationError(msg.code, msg.message)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                await ws.close()
+            raise
+        self.welcome = msg
+        self._ws = ws
+        self._connected.set()
+        self.connections += 1
+        for seq in sorted(self._unacked):  # a copy: deposit() may add while we await
+            deposit = self._unacked.get(seq)
+            if deposit is not None:
+                with contextlib.suppress(ConnectionClosed):
+                    await ws.send(encode(deposit), text=True)
+        return msg
+
+    async def _run(self) -> None:
+        """Receives until the link drops, then reconnects with backoff (unless closing)."""
+        while not self._closing:
+            ws = self._ws
+            if ws is not None:
+                try:
+                    async for raw in ws:
+                        self._on_message(raw)
+                except ConnectionClosed:
+                    pass
+                if self._ws is ws:
+                    self._ws = None
+                    self._connected.clear()
+                if ws.close_code == REPLACED_CLOSE_CODE:
+                    self.failure = ConnectionError(
+                        f"robot {self.robot_id}: a newer connection with this id replaced us"
+                    )
+                    log.warning("%s", self.failure)
+                    return
+            if self._closing or not self.reconnect:
+                return
+            if not await self._reconnect():
+                return
+
+    async def _reconnect(self) -> bool:
+        delay = self.min_backoff_s
+        while not self._closing:
+            try:
+                await self._open()
+                return True
+            except AuthenticationError as e:
+                self.failure = e
+                log.warning("robot %s: reconnect refused: %s", self.robot_id, e)
+                return False
+            except (OSError, InvalidHandshake, InvalidURI, ConnectionClosed, MessageError) as e:
+                log.debug("robot %s: reconnect failed: %r", self.robot_id, e)
+            except asyncio.TimeoutError:
+                log.debug("robot %s: reconnect timed out", self.robot_id)
+            await asyncio.sleep(delay)
+            delay = min(self.max_backoff_s, 2 * delay)
+        return False
+
+    def _on_message(self, raw: str | bytes) -> None:
+        try:
+            msg = decode_server_message(raw)
+        except MessageError as e:
+            log.warning("robot %s: unreadable server message: %s", self.robot_id, e)
+            return
+        if isinstance(msg, Ack):
+            self.acked += 1
+            self._unacked.pop(msg.seq, None)
+            if not self._unacked:
+                self._all_acked.set()
+        elif isinstance(msg, Patch):
+            self.latest_patch = msg
+            self._patch_event.set()
+        elif isinstance(msg, Error):
+            self.errors.append(msg)
+            log.info("robot %s: server refused a message: %s", self.robot_id, msg.message)
+        elif isinstance(msg, Welcome):
+            self.welcome = msg
+
+    async def _send(self, msg: Any) -> bool:
+        ws = self._ws
+        if ws is None:
+            return False
+        try:
+            await ws.send(encode(msg), text=True)
+        except ConnectionClosed:
+            return False
+        return True
+
+    # ------------------------------------------------------------------ messages
+
+    async def send_telemetry(
+        self,
+        x: float,
+        y: float,
+        heading: float,
+        *,
+        carrying: bool = False,
+        v: float = 0.0,
+        omega: float = 0.0,
+        t: float | None = None,
+    ) -> bool:
+        """Sends the robot's state; False when the link is down (the sample is dropped).
+
+        ``t`` defaults to ``time.monotonic()`` (the protocol only orders a robot's own samples).
+        """
+        msg = Telemetry(
+            seq=self._next_seq(),
+            t=time.monotonic() if t is None else float(t),
+            x=float(x),
+            y=float(y),
+            heading=float(heading),
+            carrying=bool(carrying),
+            v=float(v),
+            omega=float(omega),
+        )
+        return await self._send(msg)
+
+    async def deposit(self, x: float, y: float, amount: float) -> int:
+        """Lays pheromone at (x, y); returns the seq. Kept and resent until acked."""
+        values = {"x": float(x), "y": float(y), "amount": float(amount)}
+        for name, value in values.items():
+            if not math.isfinite(value):
+                raise ValueError(f"deposit {name} = {value!r} is not finite")
+        if values["amount"] <= 0:
+            raise ValueError(f"deposit amount = {amount!r} must be > 0")
+        if self.welcome is not None:
+            side = self.welcome.arena_size
+            for name in ("x", "y"):
+                if not 0.0 <= values[name] <= side:
+                    raise ValueError(
+                        f"deposit {name} = {values[name]!r} is outside the arena [0, {side}]"
+                    )
+        msg = Deposit(seq=self._next_seq(), **values)
+        self._unacked[msg.seq] = msg
+        self._all_acked.clear()
+        await self._send(msg)  # if the link is down, the reconnect resends it
+        return msg.seq
+
+    async def request_patch(self) -> bool:
+        """Asks for a patch now (it arrives in :attr:`latest_patch`); False when offline."""
+        return await self._send(PatchRequest(seq=self._next_seq()))
+
+    # ------------------------------------------------------------------ waiting
+
+    async def wait_patch(self, newer_than: int | None = None, timeout: float = 5.0) -> Patch:
+        """The latest patch once its tick is > ``newer_than`` (any patch when None)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            patch = self.latest_patch
+            if patch is not None and (newer_than is None or patch.tick > newer_than):
+                return patch
+            self._patch_event.clear()
+            await asyncio.wait_for(self._patch_event.wait(), max(0.0, deadline - loop.time()))
+
+    async def wait_acked(self, timeout: float = 5.0) -> None:
+        """Waits until every deposit so far is acknowledged."""
+        await asyncio.wait_for(self._all_acked.wait(), timeout)
+
+    async def wait_connected(self, timeout: float = 5.0) -> None:
+        """Waits until the link is up (after a reconnect, say)."""
+        await asyncio.wait_for(self._connected.wait(), timeout)
