@@ -327,10 +327,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_experiment)
 
-    # Listed for `stigmax --help`; main() hands its arguments to stigmax.mission.server's own parser.
+    # Listed for `stigmax --help`; main() hands their arguments to their modules' own parsers.
     sub.add_parser(
         "mission-control", help="serve the shared pheromone field to robots, with a live dashboard"
     )
+    sub.add_parser("export", help="export a trained policy to ONNX (--onnx FILE [--int8])")
 
     p = sub.add_parser("bench", help="benchmarks: sim")
     p.add_argument("what", choices=["sim"])
@@ -362,6 +363,10 @@ def main(argv: list[str] | None = None) -> int:
         from stigmax.mission.server import main_mission_control
 
         return int(main_mission_control(argv[1:]) or 0)
+    if argv[:1] == ["export"]:
+        from stigmax.export import main_export
+
+        return int(main_export(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     from stigmax.jaxcache import enable_compilation_cache
 

@@ -84,34 +84,11 @@ from stigmax.core.registry import register
 from stigmax.core.sensors import add_noise, raycast_obstacles, raycast_walls
 from stigmax.core.spaces import Box, MultiDiscrete
 from stigmax.core.spatial import neighbours_within
+from stigmax.scenarios.foraging_obs import OBS_FEATURES  # JAX-free: shared with the robot runtime
 
 Array = jax.Array
 
-OBS_FEATURES: tuple[str, ...] = (
-    "carrying",
-    "pheromone_left",
-    "pheromone_centre",
-    "pheromone_right",
-    "pheromone_here",
-    "food_bearing_sin",
-    "food_bearing_cos",
-    "food_proximity",
-    "food_density",
-    "nest_bearing_sin",
-    "nest_bearing_cos",
-    "nest_distance",
-    "at_nest",
-    "ray_m60",
-    "ray_m30",
-    "ray_0",
-    "ray_p30",
-    "ray_p60",
-    "neighbours",
-    "nearest_neighbour",
-    "collided",
-    "linear_speed",
-    "angular_speed",
-)
+
 OBS = {name: i for i, name in enumerate(OBS_FEATURES)}
 NUM_OBS = len(OBS_FEATURES)
 NUM_MOVES = 5
