@@ -36,7 +36,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from stigmax.scenarios.foraging_obs import OBS_FEATURES
+from stigmax.foraging_layout import OBS_FEATURES
 
 __all__ = [
     "FEATURES",
@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 FEATURES = OBS_FEATURES
-"""The observation's features in order (:mod:`stigmax.scenarios.foraging_obs`)."""
+"""The observation's features in order (:mod:`stigmax.foraging_layout`)."""
 _F = {name: i for i, name in enumerate(FEATURES)}
 RAY_ANGLES: tuple[float, ...] = tuple(math.radians(a) for a in (-60.0, -30.0, 0.0, 30.0, 60.0))
 """Proximity ray directions relative to the heading (positive = left), as in the simulator."""

@@ -84,7 +84,7 @@ from stigmax.core.registry import register
 from stigmax.core.sensors import add_noise, raycast_obstacles, raycast_walls
 from stigmax.core.spaces import Box, MultiDiscrete
 from stigmax.core.spatial import neighbours_within
-from stigmax.scenarios.foraging_obs import OBS_FEATURES  # JAX-free: shared with the robot runtime
+from stigmax.foraging_layout import OBS_FEATURES  # JAX-free: shared with the robot runtime
 
 Array = jax.Array
 

@@ -1,7 +1,8 @@
 """The ``foraging-v0`` observation layout, without JAX: shared by the scenario and the robot runtime.
 
 The robot builds the simulator's observation from real sensors (:mod:`stigmax.robot.runtime`); both
-read the feature order from here, so the two cannot drift apart.
+read the feature order from here, so the two cannot drift apart. It sits outside ``scenarios/``,
+where every module registers an env.
 """
 
 from __future__ import annotations
