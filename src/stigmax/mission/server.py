@@ -236,16 +236,15 @@ def _check_tokens(name: str, tokens: Any) -> dict[str, str]:
     return out
 
 
-def load_tokens(path: str | os.PathLike[str]) -> dict[str, str]:
-    """Reads a robot-token file: a YAML or JSON mapping ``robot_id: token``.
+def _read_yaml_or_json(p: Path, what: str, *, quote_error: bool) -> Any:
+    """A ``.json`` file as JSON, anything else as YAML (an empty YAML file reads as ``None``).
 
-    Kept out of the main config so the config can be committed and the secrets cannot.
+    Errors are ``ValueError`` naming ``what`` and the path; ``quote_error`` adds the parser's message.
     """
-    p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as e:
-        raise ValueError(f"tokens file {p}: cannot read it ({e})") from None
+        raise ValueError(f"{what} {p}: cannot read it ({e})") from None
     try:
         if p.suffix.lower() == ".json":
             data = json.loads(text)
@@ -254,7 +253,19 @@ def load_tokens(path: str | os.PathLike[str]) -> dict[str, str]:
 
             data = yaml.safe_load(text)
     except Exception as e:
-        raise ValueError(f"tokens file {p}: not valid YAML/JSON ({type(e).__name__})") from None
+        detail = str(e) if quote_error else type(e).__name__
+        raise ValueError(f"{what} {p}: not valid YAML/JSON ({detail})") from None
+    return data
+
+
+def load_tokens(path: str | os.PathLike[str]) -> dict[str, str]:
+    """Reads a robot-token file: a YAML or JSON mapping ``robot_id: token``.
+
+    Kept out of the main config so the config can be committed and the secrets cannot.
+    """
+    p = Path(path)
+    # The parser's message may quote the file's text, i.e. a token: only its type is shown.
+    data = _read_yaml_or_json(p, "tokens file", quote_error=False)
     if data is None:
         data = {}
     if not isinstance(data, Mapping):
@@ -384,20 +395,7 @@ class MissionConfig:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> MissionConfig:
         """Reads a YAML or JSON config file (see :meth:`from_mapping`)."""
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as e:
-            raise ValueError(f"mission config {p}: cannot read it ({e})") from None
-        try:
-            if p.suffix.lower() == ".json":
-                data = json.loads(text)
-            else:
-                import yaml
-
-                data = yaml.safe_load(text)
-        except Exception as e:
-            raise ValueError(f"mission config {p}: not valid YAML/JSON ({e})") from None
+        data = _read_yaml_or_json(Path(path), "mission config", quote_error=True)
         return cls.from_mapping(data or {})
 
     def limits(self) -> Limits:
