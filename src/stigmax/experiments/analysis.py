@@ -14,7 +14,7 @@ expectation, which the report turns into "reproduced" or "not reproduced". Expec
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -62,6 +62,18 @@ def select(frame: Any, where: Mapping[str, Any] | None) -> Any:
             keep |= frame[factor].isna()
         frame = frame[keep]
     return frame
+
+
+def matched_pairs(
+    frame: Any, metric: str, factor: str, a: Any, b: Any, pair_on: Sequence[str]
+) -> Any:
+    """``metric`` under ``factor = a`` and ``= b`` side by side (columns ``a``, ``b``), one row per
+    matched ``pair_on`` key (by default a training seed's episode, which has the same key in every
+    cell); keys present under one level only are dropped."""
+    labels = frame[factor].map(level_label)
+    left = frame[labels == level_label(a)].set_index(list(pair_on))[metric]
+    right = frame[labels == level_label(b)].set_index(list(pair_on))[metric]
+    return left.to_frame("a").join(right.to_frame("b"), how="inner")
 
 
 def _groups(frame: Any, metric: str, factor: str) -> dict[str, np.ndarray]:
@@ -180,10 +192,7 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
         factor = spec["factor"]
         on = list(spec.get("pair_on") or ["train_seed", "episode"])
         la, lb = level_label(spec["a"]), level_label(spec["b"])
-        labels = frame[factor].map(level_label)
-        left = frame[labels == la].set_index(on)[metric]
-        right = frame[labels == lb].set_index(on)[metric]
-        joined = left.to_frame("a").join(right.to_frame("b"), how="inner")
+        joined = matched_pairs(frame, metric, factor, la, lb, on)
         if joined.empty:
             raise ValueError(
                 f"wilcoxon: no matched pairs of {factor}={la} and {factor}={lb} on {on}"

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from stigmax.experiments.analysis import matched_pairs
 from stigmax.experiments.spec import level_label
 
 
@@ -130,10 +131,7 @@ def paired(
 ) -> Path:
     """Per-trial differences ``a − b`` over matched episodes, sorted, as bars (positive in green)."""
     plt = _plt()
-    labels = frame[factor].map(level_label)
-    left = frame[labels == level_label(a)].set_index(list(pair_on))[metric]
-    right = frame[labels == level_label(b)].set_index(list(pair_on))[metric]
-    joined = left.to_frame("a").join(right.to_frame("b"), how="inner")
+    joined = matched_pairs(frame, metric, factor, a, b, pair_on)
     diff = np.sort((joined["a"] - joined["b"]).to_numpy(np.float64))[::-1]
     fig, ax = plt.subplots(figsize=(6.5, 3.4))
     colors = np.where(diff > 0, "tab:green", np.where(diff < 0, "tab:red", "tab:gray"))

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from stigmax.experiments.spec import Cell, Experiment, Training
+from stigmax.experiments.spec import Cell, Experiment, Training, train_dir
 
 CELLS_DIR = "cells"
 RESULTS_FILE = "results.csv"
@@ -109,7 +109,7 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
     key = jax.random.PRNGKey(cell.seed)
     run_dir = None
     if cell.train_seed is not None:
-        run_dir = str(Path(root) / "train" / cell.policy / f"seed{cell.train_seed}")
+        run_dir = str(train_dir(root, cell.policy, cell.train_seed))
     elif is_run_dir(cell.policy):
         run_dir = cell.policy
     if run_dir is not None:
@@ -214,7 +214,7 @@ def _progress(total: int, done: int, enabled: bool, what: str) -> Any:
 
 
 def _run_local(
-    exp: Experiment, root: Path, todo: list[Cell], trainings: list[tuple[Training, int]], bar: Any
+    root: Path, todo: list[Cell], trainings: list[tuple[Training, int]]
 ) -> Iterable[tuple[Cell, dict[str, Any]]]:
     for training, seed in trainings:
         ensure_trained(training, seed, root)
@@ -231,7 +231,6 @@ def _on_worker(fn: Callable[..., Any], *args: Any) -> Any:
 
 
 def _run_ray(
-    exp: Experiment,
     root: Path,
     todo: list[Cell],
     trainings: list[tuple[Training, int]],
@@ -294,9 +293,9 @@ def run_experiment(
     )
     with _progress(len(cells), len(cells) - len(todo), progress, "cells") as bar:
         if executor == "local":
-            stream = _run_local(exp, root, todo, trainings, bar)
+            stream = _run_local(root, todo, trainings)
         else:
-            stream = _run_ray(exp, root, todo, trainings, address)
+            stream = _run_ray(root, todo, trainings, address)
         done = len(cells) - len(todo)
         for cell, result in stream:
             write_cell(root, cell, result)

@@ -85,19 +85,26 @@ class Training:
     set: dict[str, Any]
     seeds: tuple[int, ...]
     factors: dict[str, Any]
+    fingerprint: str = dataclasses.field(default="", compare=False)
+    """Hash of the train config file and the overrides, so a cell of a retrained policy is new.
+    Taken once, when the training is made: editing the file mid-run must not re-key the cells."""
+
+    def __post_init__(self) -> None:
+        if not self.fingerprint:
+            text = Path(self.config).read_text() + json.dumps(self.set, sort_keys=True, default=str)
+            object.__setattr__(self, "fingerprint", hashlib.sha256(text.encode()).hexdigest()[:16])
 
     def overrides(self, seed: int) -> dict[str, Any]:
         """The ``stigmax train --set`` overrides of one seed's run."""
         return {**self.set, "run.seed": int(seed), "run.progress": False}
 
     def run_dir(self, root: Path, seed: int) -> Path:
-        return Path(root) / "train" / self.name / f"seed{seed}"
+        return train_dir(root, self.name, seed)
 
-    @property
-    def fingerprint(self) -> str:
-        """Hash of the train config file and the overrides: a cell of a retrained policy is new."""
-        text = Path(self.config).read_text() + json.dumps(self.set, sort_keys=True, default=str)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+def train_dir(root: str | Path, name: str, seed: int) -> Path:
+    """Where an experiment in ``root`` keeps the run of training ``name`` with ``seed``."""
+    return Path(root) / "train" / name / f"seed{seed}"
 
 
 @dataclasses.dataclass(frozen=True)
