@@ -20,6 +20,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from stigmax.fileio import atomic_write_text
+
 DEFAULT_GRID: tuple[tuple[int, int], ...] = (
     *tuple((agents, envs) for agents in (8, 32, 128) for envs in (1, 64, 1024)),
     (1024, 1),
@@ -170,12 +172,10 @@ def machine_info() -> dict[str, Any]:
 
 def write_json(results: list[SimResult], path: Path) -> None:
     """Writes results and machine facts atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(
-        json.dumps({"machine": machine_info(), "results": [asdict(r) for r in results]}, indent=2)
+    atomic_write_text(
+        path,
+        json.dumps({"machine": machine_info(), "results": [asdict(r) for r in results]}, indent=2),
     )
-    os.replace(tmp, path)
 
 
 HEADER = f"{'agents':>7} {'envs':>6} {'agent-steps/s':>15} {'env-steps/s':>13} {'compile s':>10} {'peak MiB':>9}"

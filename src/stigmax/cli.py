@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 import warnings
@@ -17,6 +16,8 @@ from typing import Any
 
 import numpy as np
 import yaml
+
+from stigmax.fileio import atomic_write_text
 
 
 def parse_overrides(pairs: list[str] | None) -> dict[str, Any]:
@@ -40,17 +41,6 @@ def summarize(values: np.ndarray) -> dict[str, float]:
     std = float(values.std(ddof=1)) if n > 1 else 0.0
     half = float(stats.t.ppf(0.975, n - 1) * std / np.sqrt(n)) if n > 1 else float("nan")
     return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Writes ``text`` to ``path`` through a temporary file, so readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())  # on disk before the rename, so a crash leaves old or new, not empty
-    os.replace(tmp, path)
 
 
 def record_video(

@@ -64,6 +64,8 @@ from typing import Any
 
 import numpy as np
 
+from stigmax.fileio import atomic_write_bytes
+
 OPSET = 17
 """ONNX opset of exported models: the first with ``LayerNormalization`` (tested with onnxruntime
 1.32)."""
@@ -617,20 +619,6 @@ def _compare_rollout(
     }
 
 
-def _write_atomic(data: bytes, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 # ------------------------------------------------------------------------------------------ export
 def export_onnx(
     run_dir: str | Path,
@@ -699,7 +687,7 @@ def export_onnx(
         float_max_error=float_err,
     )
     if not int8:
-        _write_atomic(float_bytes, path)
+        atomic_write_bytes(path, float_bytes)
         return report
 
     with tempfile.TemporaryDirectory(prefix="stigmax-export-") as tmp:
@@ -747,7 +735,7 @@ def export_onnx(
     onnx.helper.set_model_props(q_model, q_meta)
     q_bytes = q_model.SerializeToString()
     report.int8_bytes = len(q_bytes)
-    _write_atomic(q_bytes, path)
+    atomic_write_bytes(path, q_bytes)
     return report
 
 

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from stigmax._closing import Closing
-from stigmax.cli import atomic_write_text
+from stigmax.fileio import atomic_write_text
 
 METRICS_FILE = "metrics.jsonl"
 """Name of the metrics file inside a run directory."""

@@ -289,7 +289,7 @@ def train(
         stigmax.runlog.NonFiniteError: a loss or parameter became NaN/inf (nothing is checkpointed).
     """
     from stigmax.checkpoint import Checkpointer
-    from stigmax.cli import atomic_write_text
+    from stigmax.fileio import atomic_write_text
     from stigmax.runlog import MetricsLog, Progress, TensorBoardLog, check_finite
 
     overrides = dict(overrides or {})

@@ -7,7 +7,7 @@ returns the path. Error bars are t-based 95% confidence intervals of the per-epi
 
 from __future__ import annotations
 
-import os
+import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -16,6 +16,7 @@ import numpy as np
 
 from stigmax.experiments.analysis import matched_pairs
 from stigmax.experiments.spec import level_label
+from stigmax.fileio import atomic_write_bytes
 
 
 def _plt() -> Any:
@@ -28,11 +29,10 @@ def _plt() -> Any:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
     _plt().close(fig)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buffer.getvalue())
     return path
 
 

@@ -127,7 +127,7 @@ def _training_lines(exp: Experiment, root: Path) -> list[str]:
 
 def write_report(exp: Experiment, root: Path, table: Any) -> Path:
     """Runs every study's analyses and figures; writes ``analysis.json`` and ``report.md``."""
-    from stigmax.cli import atomic_write_text
+    from stigmax.fileio import atomic_write_text
 
     root = Path(root)
     all_results: dict[str, Any] = {}

@@ -149,7 +149,7 @@ def cell_path(root: Path, cell: Cell) -> Path:
 
 
 def write_cell(root: Path, cell: Cell, result: dict[str, Any]) -> None:
-    from stigmax.cli import atomic_write_text
+    from stigmax.fileio import atomic_write_text
 
     atomic_write_text(cell_path(root, cell), json.dumps(result))
 
@@ -201,7 +201,7 @@ def results_table(exp: Experiment, root: Path) -> Any:
 
 
 def write_table(frame: Any, path: Path) -> None:
-    from stigmax.cli import atomic_write_text
+    from stigmax.fileio import atomic_write_text
 
     atomic_write_text(path, frame.to_csv(index=False))
 
@@ -273,7 +273,7 @@ def run_experiment(
 
     Returns the run folder. Finished cells in ``out`` are reused; a half-trained run is resumed.
     """
-    from stigmax.cli import atomic_write_text
+    from stigmax.fileio import atomic_write_text
 
     if executor not in EXECUTORS:
         raise ValueError(f"executor {executor!r}; allowed: {', '.join(EXECUTORS)}")
