@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import threading
 import time
 import zlib
 from collections.abc import Callable
@@ -70,6 +71,19 @@ EXAMPLES: list[dict[str, Any]] = [
         "ang": [0.0],
     },
     {"seq": 13, "t": "hello", "ang": [-1.047198, 0.0, 1.047198], "ms": 5, "tpr": 360, "wr": 0.02},
+    {"seq": 14, "t": "grip", "close": True},
+    {"seq": 15, "t": "grip", "close": False},
+    {
+        "seq": 16,
+        "t": "state",
+        "enc_l": 1,
+        "enc_r": 2,
+        "tof": [1.0],
+        "wd": False,
+        "ms": 7,
+        "hold": True,
+    },
+    {"seq": 17, "t": "hello", "ang": [0.0], "ms": 5, "grip": True},
 ]
 
 
@@ -126,6 +140,12 @@ MALFORMED: list[tuple[str, bytes, type[FrameError], str]] = [
     ("inner newline", GOOD[:10] + b"\n" + GOOD[10:], FrameError, "line break"),
     ("long err", raw_frame('{"seq":1,"t":"nak","ack":1,"err":"' + "x" * 121 + '"}'), FrameError, "at most 120 characters"),
     ("long list", raw_frame('{"seq":1,"t":"hello","ms":0,"ang":[' + ",".join(["0"] * 33) + "]}"), FrameError, "at most 32 elements"),
+    ("grip without close", raw_frame('{"seq":1,"t":"grip"}'), FrameError, "missing field 'close' in 'grip'"),
+    ("grip close as int", raw_frame('{"seq":1,"t":"grip","close":1}'), FrameError, "field 'close' of 'grip' must be true or false, got int 1"),
+    ("grip close as string", raw_frame('{"seq":1,"t":"grip","close":"true"}'), FrameError, "field 'close' of 'grip' must be true or false"),
+    ("grip unknown field", raw_frame('{"seq":1,"t":"grip","close":true,"force":2}'), FrameError, "unknown field(s) 'force' in 'grip'"),
+    ("hold not bool", raw_frame('{"seq":1,"t":"state","enc_l":0,"enc_r":0,"tof":[],"wd":true,"ms":0,"hold":0}'), FrameError, "field 'hold' of 'state' must be true or false"),
+    ("hello grip not bool", raw_frame('{"seq":1,"t":"hello","ms":0,"ang":[0],"grip":"yes"}'), FrameError, "field 'grip' of 'hello' must be true or false"),
 ]  # fmt: skip
 
 
@@ -392,6 +412,45 @@ def test_mcu_watchdog_stops_motors_and_resumes_on_next_command() -> None:
     assert mcu.stats["watchdog_trips"] == 2 and mcu.wheel_speeds == (0.05, 0.05)
 
 
+def test_mcu_applies_each_grip_once_and_retries_a_close_with_a_new_seq() -> None:
+    calls: list[bool] = []
+    mcu, clock = make_mcu(on_grip=calls.append)
+    assert not mcu.gripper_closed and mcu.grip_commands == 0  # the servo boots open
+    close = encode({"seq": 20, "t": "grip", "close": True})
+    assert [(r["t"], r["ack"]) for r in replies(mcu.feed(close))] == [("ack", 20)]
+    assert calls == [True] and mcu.gripper_closed and mcu.grip_commands == 1
+    # A resend (its ack was lost) is acked again but must not drive the servo a second time.
+    assert [(r["t"], r["ack"]) for r in replies(mcu.feed(close))] == [("ack", 20)]
+    assert calls == [True] and mcu.grip_commands == 1 and mcu.stats["duplicates"] == 1
+    # The same request with a new seq is a new command: a grab that caught nothing is re-tried.
+    mcu.feed(encode({"seq": 21, "t": "grip", "close": True}))
+    assert calls == [True, True] and mcu.gripper_closed and mcu.grip_commands == 2
+    mcu.feed(encode({"seq": 22, "t": "grip", "close": False}))
+    assert calls == [True, True, False] and not mcu.gripper_closed
+    assert mcu.stats["applied"] == 3
+    # grip feeds the watchdog like any host frame, but (like ping) does not restart the motors.
+    mcu.feed(encode({"seq": 23, "t": "cmd", "l": 0.2, "r": 0.2}))
+    clock.now += 0.4
+    mcu.feed(encode({"seq": 24, "t": "grip", "close": True}))
+    clock.now += 0.4
+    assert not mcu.check_watchdog() and mcu.wheel_speeds == (0.2, 0.2)
+    clock.now += 0.2
+    assert mcu.check_watchdog() and mcu.wheel_speeds == (0.0, 0.0)
+    mcu.feed(encode({"seq": 25, "t": "grip", "close": False}))
+    assert mcu.watchdog_tripped and mcu.wheel_speeds == (0.0, 0.0)
+    assert mcu.gripper_closed is False  # the watchdog never touches the gripper; only grip does
+
+
+def test_mcu_state_frame_carries_hold_only_when_given() -> None:
+    mcu, _ = make_mcu()
+    assert "hold" not in decode(mcu.state_frame(1, 2, [0.5]))
+    assert decode(mcu.state_frame(1, 2, [0.5], hold=True))["hold"] is True
+    assert decode(mcu.state_frame(1, 2, [0.5], hold=False))["hold"] is False
+    # Without a callback, the owner notices grip commands through the counter.
+    mcu.feed(encode({"seq": 1, "t": "grip", "close": True}))
+    assert mcu.grip_commands == 1 and mcu.gripper_closed
+
+
 def test_mcu_ping_gets_ack_and_hello_and_drop_next_is_silent() -> None:
     mcu, clock = make_mcu()
     clock.now += 1.234
@@ -474,6 +533,24 @@ def test_link_acked_command(in_waiting: bool) -> None:
     s = link.stats
     assert (s["sent"], s["acked"], s["resent"], s["timeouts"], s["naks"]) == (3, 3, 0, 0, 0)
     assert link.next_seq == 13
+
+
+def test_link_grip_is_acked_resent_with_its_seq_and_applied_once() -> None:
+    calls: list[bool] = []
+    mcu = McuProtocol(hello={"ang": [0.0], "grip": True}, on_grip=calls.append)
+    port = FakePort(mcu)
+    link = SerialLink(port, initial_seq=10, ack_timeout=0.01)
+    assert link.grip(True) and mcu.gripper_closed and calls == [True]
+    assert port.written == [{"seq": 10, "t": "grip", "close": True}]
+    port.drop_writes = 1  # the first try is lost: resent with the same seq, applied once
+    assert link.grip(False) and calls == [True, False] and not mcu.gripper_closed
+    assert [w["seq"] for w in port.written] == [10, 11, 11]
+    s = link.stats
+    assert (s["sent"], s["acked"], s["resent"], s["timeouts"], s["failed"]) == (3, 2, 1, 1, 0)
+    port.drop_writes = 99
+    assert not link.grip(True) and link.stats["failed"] == 1 and calls == [True, False]
+    with pytest.raises(ValueError, match="close must be True or False, got int 1"):
+        link.grip(1)  # type: ignore[arg-type]
 
 
 def test_link_resends_at_once_on_nak_with_the_same_seq() -> None:
@@ -790,3 +867,122 @@ def test_pty_tof_against_a_wall_at_a_known_distance() -> None:
         with open_link(sim.port) as link:
             state = wait_for(link, is_state)
             assert state is not None and state["tof"] == [2.0] * 5  # no echo within range
+
+
+# ------------------------------------------------------------------------ gripper in the simulator
+
+
+class FakeGripper:
+    """A world stub: records where the robot grabbed and released; ``reach`` decides each grab.
+
+    Locked because the simulator calls it from its own thread while the test reads it.
+    """
+
+    def __init__(self, reach: bool = True) -> None:
+        self.reach = reach
+        self.grabs: list[tuple[float, float]] = []
+        self.releases: list[tuple[float, float]] = []
+        self._lock = threading.Lock()
+
+    def grab(self, x: float, y: float) -> bool:
+        with self._lock:
+            self.grabs.append((x, y))
+            return self.reach
+
+    def release(self, x: float, y: float) -> None:
+        with self._lock:
+            self.releases.append((x, y))
+
+    def calls(self) -> tuple[int, int]:
+        with self._lock:
+            return len(self.grabs), len(self.releases)
+
+
+def next_state(link: SerialLink) -> dict[str, Any] | None:
+    """The first ``state`` sent after the last ack: frames already read may predate it."""
+    link.poll()
+    return wait_for(link, is_state)
+
+
+def grip_frame(seq: int, close: bool) -> bytes:
+    return encode({"seq": seq, "t": "grip", "close": close})
+
+
+def test_sim_gripper_grabs_and_releases_once_per_seq() -> None:
+    world = FakeGripper()
+    sim = SimulatedEsp32(start_pose=(0.7, 0.4, 0.0), gripper=world)
+    assert not sim.holding and not sim.gripper_closed
+    sim.protocol.feed(grip_frame(1, True))
+    sim.protocol.feed(grip_frame(1, True))  # a resend: acked, not applied, grab not called again
+    assert world.grabs == [(0.7, 0.4)] and sim.holding and sim.gripper_closed
+    sim.protocol.feed(grip_frame(2, True))  # closing while holding: nothing to grab
+    assert world.calls() == (1, 0) and sim.holding
+    sim.protocol.feed(grip_frame(3, False))
+    sim.protocol.feed(grip_frame(3, False))
+    assert world.releases == [(0.7, 0.4)] and not sim.holding and not sim.gripper_closed
+    sim.protocol.feed(grip_frame(4, False))  # opening while empty: nothing to release
+    assert world.calls() == (1, 1)
+    assert sim.stats["duplicates"] == 2 and sim.stats["applied"] == 4
+    # Without a gripper the grip frame is acked and ignored; holding stays False.
+    bare = SimulatedEsp32()
+    (ack,) = replies(bare.protocol.feed(grip_frame(1, True)))
+    assert ack["ack"] == 1 and not bare.holding and bare.gripper_closed
+
+
+def test_pty_gripper_grabs_and_releases_at_the_true_pose() -> None:
+    world = FakeGripper()
+    with SimulatedEsp32(start_pose=(0.6, 0.8, 0.0), gripper=world) as sim:
+        with open_link(sim.port) as link:
+            assert link.ping()
+            hello = wait_for(link, lambda f: f["t"] == "hello")
+            assert hello is not None and hello["grip"] is True
+            state = wait_for(link, is_state)
+            assert state is not None and state["hold"] is False
+            assert link.grip(True)
+            assert world.grabs == [pytest.approx(sim.pose[:2])] and sim.holding
+            state = next_state(link)
+            assert state is not None and state["hold"] is True
+            # Carry it somewhere else, stop, and release it there.
+            for _ in range(3):
+                assert link.send_command(0.2, 0.2)
+                time.sleep(0.05)
+            assert link.stop()
+            assert link.grip(False)
+            (released,) = world.releases
+            assert released == pytest.approx(sim.pose[:2]) and released[0] > 0.6 + 0.01
+            assert released[1] == pytest.approx(0.8)
+            state = next_state(link)
+            assert state is not None and state["hold"] is False and not sim.holding
+            assert world.calls() == (1, 1) and link.stats["failed"] == 0
+
+
+def test_pty_gripper_close_on_nothing_then_retry() -> None:
+    world = FakeGripper(reach=False)
+    with SimulatedEsp32(gripper=world) as sim, open_link(sim.port) as link:
+        assert link.grip(True)
+        assert world.calls() == (1, 0) and sim.gripper_closed and not sim.holding
+        state = next_state(link)
+        assert state is not None and state["hold"] is False
+        world.reach = True  # an item came into reach: closing again (a new seq) re-tries
+        assert link.grip(True)
+        assert world.calls() == (2, 0) and sim.holding
+        state = next_state(link)
+        assert state is not None and state["hold"] is True
+    # A corrupted ack makes the host resend the same seq: the grab still happens once.
+    world = FakeGripper()
+    with SimulatedEsp32(telemetry_hz=0.2, gripper=world) as sim, open_link(sim.port) as link:
+        assert link.ping()
+        sim.corrupt_next(1)
+        assert link.grip(True)
+        assert link.stats["resent"] >= 1 and sim.stats["duplicates"] >= 1
+        assert world.calls() == (1, 0) and sim.holding
+
+
+def test_pty_without_gripper_sends_neither_grip_nor_hold() -> None:
+    with SimulatedEsp32() as sim, open_link(sim.port) as link:
+        assert link.ping()
+        hello = wait_for(link, lambda f: f["t"] == "hello")
+        assert hello is not None and "grip" not in hello
+        assert link.grip(True)  # acked and ignored
+        state = next_state(link)
+        assert state is not None and "hold" not in state and not sim.holding

@@ -4,7 +4,8 @@ The host opens :attr:`SimulatedEsp32.port` (``/dev/pts/N``) with pyserial exactl
 the real UART. Behind it a background thread does what the firmware does: runs
 :class:`~stigmax.robot.serial_link.McuProtocol` on the received bytes, drives a differential-drive
 robot in a rectangular arena with circular obstacles at a fixed physics rate, counts encoder ticks,
-ray-casts a scanning ToF sensor and sends ``state`` telemetry. Faults can be injected
+ray-casts a scanning ToF sensor, optionally works a gripper against a shared world object
+(:class:`Gripper`) and sends ``state`` telemetry. Faults can be injected
 (:meth:`SimulatedEsp32.corrupt_next`, :meth:`SimulatedEsp32.drop_next`) to exercise the link's
 error handling.
 
@@ -26,16 +27,41 @@ import threading
 import time
 import tty
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from stigmax.robot.serial_link import FRAME_START, MAX_RAYS, McuProtocol
 
-__all__ = ["SimulatedEsp32", "cast_ray", "integrate_pose", "wrap_angle"]
+__all__ = ["Gripper", "SimulatedEsp32", "cast_ray", "integrate_pose", "wrap_angle"]
 
 _TX_CAP = 64 * 1024  # bytes of unsent output kept while the host is not reading
 _MAX_CATCHUP = 10  # physics ticks run back to back when the thread was held up
+
+
+class Gripper(Protocol):
+    """The world's side of the simulated gripper: which items exist and which one is in reach.
+
+    Why a protocol: the items belong to the world (a foraging arena with food and a nest), which
+    many :class:`SimulatedEsp32` instances share, each on its own thread. The simulator only knows
+    when its servo closes or opens and where the robot truly is; the world decides reach and does
+    its own locking. Both methods are called from the simulator's thread while it holds its own
+    lock, so they must not call back into that :class:`SimulatedEsp32` (its lock is re-entrant for
+    that thread, but another simulator's is not: keep world calls free of simulator calls).
+    """
+
+    def grab(self, x: float, y: float) -> bool:
+        """The gripper closed at the robot's true position ``(x, y)`` (m) holding nothing.
+
+        Returns whether an item was taken (the world removes it from the floor); False when
+        nothing was in reach, and the robot may try again later.
+        """
+        ...
+
+    def release(self, x: float, y: float) -> None:
+        """The gripper opened at ``(x, y)`` (m) while holding an item; the world takes it back
+        (e.g. delivered when in the nest, dropped on the floor elsewhere)."""
+        ...
 
 
 def wrap_angle(a: float) -> float:
@@ -73,11 +99,13 @@ def cast_ray(
     arena: tuple[float, float],
     obstacles: Sequence[tuple[float, float, float]],
     max_range: float,
+    rects: Sequence[tuple[float, float, float, float]] = (),
 ) -> float:
     """Distance from ``(x, y)`` along world angle ``angle`` to the first wall or obstacle.
 
-    Returns ``max_range`` when nothing is hit within it (what the ToF sensor reports for "no echo"),
-    and 0 when the origin is inside an obstacle.
+    ``obstacles`` are circles ``(cx, cy, r)``, ``rects`` axis-aligned boxes
+    ``(x_min, y_min, x_max, y_max)``. Returns ``max_range`` when nothing is hit within it (what
+    the ToF sensor reports for "no echo"), and 0 when the origin is inside an obstacle.
     """
     dx, dy = math.cos(angle), math.sin(angle)
     width, height = arena
@@ -100,7 +128,25 @@ def cast_ray(
         if disc < 0.0 or b > 0.0:  # misses, or the circle is behind the origin
             continue
         t = min(t, -b - math.sqrt(disc))
+    for x0, y0, x1, y1 in rects:  # slab method
+        if x0 <= x <= x1 and y0 <= y <= y1:
+            return 0.0
+        t_near, t_far = -math.inf, math.inf
+        for o, d, lo, hi in ((x, dx, x0, x1), (y, dy, y0, y1)):
+            if abs(d) < 1e-12:
+                if not lo <= o <= hi:
+                    t_near = math.inf
+                    break
+                continue
+            a, b = (lo - o) / d, (hi - o) / d
+            t_near, t_far = max(t_near, min(a, b)), min(t_far, max(a, b))
+        if t_near <= t_far and t_near >= 0.0:
+            t = min(t, t_near)
     return min(max(t, 0.0), max_range)
+
+
+def _is_finite_number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
 
 
 def _positive(name: str, value: Any) -> float:
@@ -144,6 +190,7 @@ class SimulatedEsp32:
         watchdog_s: host silence before the motors stop, s.
         arena: (width, height) of the walled arena, m.
         obstacles: circles ``(cx, cy, radius)``, m.
+        rects: axis-aligned boxes ``(x_min, y_min, x_max, y_max)``, m.
         start_pose: ``(x, y, heading)``; the robot disc must start clear of walls and obstacles.
         robot_radius: radius of the robot's disc for collisions, m.
         n_rays: number of ToF scan angles, evenly spread over ``tof_fov_deg``; ignored if
@@ -154,6 +201,11 @@ class SimulatedEsp32:
         tof_noise_std: std of Gaussian noise added to each reading, m (readings stay in range).
         wheel_noise_std: std of multiplicative noise on each wheel's speed per tick.
         seed: seeds the noise generator (numpy) and the fault-injection positions.
+        gripper: the world's item logic; with one, ``hello`` carries ``"grip": true``, every
+            ``state`` carries ``hold``, and applied ``grip`` frames call :meth:`Gripper.grab`
+            (``close: true`` while holding nothing) or :meth:`Gripper.release` (``close: false``
+            while holding) at the true position. None: no gripper, ``grip`` frames are acked and
+            ignored, and neither field is sent (as on an ESP32 without the servo).
     """
 
     def __init__(
@@ -168,6 +220,7 @@ class SimulatedEsp32:
         watchdog_s: float = 0.5,
         arena: tuple[float, float] = (2.0, 2.0),
         obstacles: Sequence[tuple[float, float, float]] = (),
+        rects: Sequence[tuple[float, float, float, float]] = (),
         start_pose: tuple[float, float, float] = (1.0, 1.0, 0.0),
         robot_radius: float = 0.05,
         n_rays: int = 5,
@@ -177,6 +230,7 @@ class SimulatedEsp32:
         tof_noise_std: float = 0.0,
         wheel_noise_std: float = 0.0,
         seed: int = 0,
+        gripper: Gripper | None = None,
     ) -> None:
         self.physics_hz = _positive("physics_hz", physics_hz)
         self.telemetry_hz = _positive("telemetry_hz", telemetry_hz)
@@ -213,6 +267,18 @@ class SimulatedEsp32:
                 )
             )
         self.obstacles = tuple(obs)
+        boxes = []
+        for i, r in enumerate(rects):
+            if (
+                len(r) != 4
+                or not all(_is_finite_number(v) for v in r)
+                or not (r[0] < r[2] and r[1] < r[3])
+            ):
+                raise ValueError(
+                    f"rects[{i}] must be (x_min, y_min, x_max, y_max) in m with min < max, got {r!r}"
+                )
+            boxes.append(tuple(float(v) for v in r))
+        self.rects: tuple[tuple[float, float, float, float], ...] = tuple(boxes)  # type: ignore[assignment]
         if tof_angles is None:
             if (
                 isinstance(n_rays, bool)
@@ -247,18 +313,24 @@ class SimulatedEsp32:
         self._next_telemetry = 0.0
         self._travel = [0.0, 0.0]  # metres rolled by each wheel
         self._lock = threading.RLock()
+        self.gripper = gripper
+        self._holding = False
+        hello: dict[str, Any] = {
+            "ang": list(self.tof_angles),
+            "tpr": self.ticks_per_rev,
+            "wr": self.wheel_radius,
+            "wb": self.wheel_base,
+            "vmax": self.max_wheel_speed,
+            "wd_ms": max(1, round(self.watchdog_s * 1000)),
+        }
+        if gripper is not None:
+            hello["grip"] = True
         self.protocol = McuProtocol(
             watchdog_s=self.watchdog_s,
             max_wheel_speed=self.max_wheel_speed,
             clock=lambda: self._sim_time,
-            hello={
-                "ang": list(self.tof_angles),
-                "tpr": self.ticks_per_rev,
-                "wr": self.wheel_radius,
-                "wb": self.wheel_base,
-                "vmax": self.max_wheel_speed,
-                "wd_ms": max(1, round(self.watchdog_s * 1000)),
-            },
+            hello=hello,
+            on_grip=self._on_grip if gripper is not None else None,
         )
         self._tx = bytearray()
         self._corrupt = 0
@@ -297,6 +369,19 @@ class SimulatedEsp32:
             return self._ticks(0), self._ticks(1)
 
     @property
+    def holding(self) -> bool:
+        """Whether the gripper holds an item (the ``hold`` telemetry field); always False without
+        a gripper."""
+        with self._lock:
+            return self._holding
+
+    @property
+    def gripper_closed(self) -> bool:
+        """The last commanded gripper state (True = closed), whether or not it caught anything."""
+        with self._lock:
+            return self.protocol.gripper_closed
+
+    @property
     def sim_time(self) -> float:
         """Simulated seconds since construction."""
         with self._lock:
@@ -315,7 +400,9 @@ class SimulatedEsp32:
             x, y, heading = self._pose
             out = []
             for a in self.tof_angles:
-                d = cast_ray(x, y, heading + a, self.arena, self.obstacles, self.tof_range)
+                d = cast_ray(
+                    x, y, heading + a, self.arena, self.obstacles, self.tof_range, self.rects
+                )
                 if self.tof_noise_std:
                     d = min(max(d + self._rng.normal(0.0, self.tof_noise_std), 0.0), self.tof_range)
                 out.append(round(d, 4))
@@ -354,7 +441,26 @@ class SimulatedEsp32:
             self._travel[1] += v_right * dt
             if self._sim_time + 1e-9 >= self._next_telemetry:
                 self._next_telemetry += 1.0 / self.telemetry_hz
-                self._queue(self.protocol.state_frame(self._ticks(0), self._ticks(1), self.scan()))
+                hold = self._holding if self.gripper is not None else None
+                frame = self.protocol.state_frame(self._ticks(0), self._ticks(1), self.scan(), hold)
+                self._queue(frame)
+
+    def _on_grip(self, close: bool) -> None:
+        """Carries out an applied ``grip`` frame (the protocol calls it once per new seq).
+
+        Runs inside :meth:`McuProtocol.feed`, which the firmware thread calls under the lock; the
+        lock is taken again (re-entrant) so a test feeding :attr:`protocol` by hand is safe too.
+        The world acts at once, before the ack goes out, so a host that got its ack sees the result
+        in the very next ``state``. A close while holding and an open while empty change nothing.
+        """
+        assert self.gripper is not None
+        with self._lock:
+            x, y, _ = self._pose
+            if close and not self._holding:
+                self._holding = bool(self.gripper.grab(x, y))
+            elif not close and self._holding:
+                self.gripper.release(x, y)
+                self._holding = False
 
     def _ticks(self, wheel: int) -> int:
         turns = self._travel[wheel] / (2.0 * math.pi * self.wheel_radius)
@@ -372,6 +478,20 @@ class SimulatedEsp32:
                 if d == 0.0:
                     dx, dy, d = 1.0, 0.0, 1.0
                 x, y = cx + dx / d * (r + rr), cy + dy / d * (r + rr)
+        for x0, y0, x1, y1 in self.rects:
+            # Nearest point of the box; push the disc out along the line to it (or, from inside,
+            # out of the nearest face).
+            nx, ny = min(max(x, x0), x1), min(max(y, y0), y1)
+            dx, dy = x - nx, y - ny
+            d = math.hypot(dx, dy)
+            if d >= rr:
+                continue
+            if d > 0.0:
+                x, y = nx + dx / d * rr, ny + dy / d * rr
+            else:
+                faces = ((x - x0, -1, 0), (x1 - x, 1, 0), (y - y0, 0, -1), (y1 - y, 0, 1))
+                gap, fx, fy = min(faces)
+                x, y = x + fx * (gap + rr), y + fy * (gap + rr)
         return min(max(x, rr), width - rr), min(max(y, rr), height - rr)
 
     # ------------------------------------------------------------------------------------- I/O

@@ -79,7 +79,7 @@ MAX_RAYS = 32
 MAX_ERR_LEN = 120
 """Longest ``err`` text in a ``nak``; the MCU truncates its reason to this many ASCII characters."""
 
-HOST_TYPES = frozenset({"cmd", "ping", "stop"})
+HOST_TYPES = frozenset({"cmd", "grip", "ping", "stop"})
 """Message types the host sends; the MCU acknowledges each one."""
 
 MCU_TYPES = frozenset({"ack", "nak", "state", "hello"})
@@ -150,6 +150,9 @@ SCHEMAS: dict[str, dict[str, FieldSpec]] = {
         "l": FieldSpec("float", unit="m/s", doc="left wheel speed; the MCU clamps it to +-vmax"),
         "r": FieldSpec("float", unit="m/s", doc="right wheel speed; the MCU clamps it to +-vmax"),
     },
+    "grip": {
+        "close": FieldSpec("bool", doc="true = close the gripper (grab), false = open (release)"),
+    },
     "ping": {},
     "stop": {},
     # MCU -> host
@@ -171,6 +174,9 @@ SCHEMAS: dict[str, dict[str, FieldSpec]] = {
         "ang": FieldSpec(
             "floats", -_TWO_PI, _TWO_PI, MAX_RAYS, False, "rad", "scan angles (normally in hello)"
         ),
+        "hold": FieldSpec(
+            "bool", required=False, doc="true while the gripper holds an item (no gripper: absent)"
+        ),
     },
     "hello": {
         "ang": FieldSpec(
@@ -182,6 +188,7 @@ SCHEMAS: dict[str, dict[str, FieldSpec]] = {
         "wb": FieldSpec("float", 1e-3, 10.0, required=False, unit="m", doc="wheel base"),
         "vmax": FieldSpec("float", 0.0, 10.0, required=False, unit="m/s", doc="wheel speed clamp"),
         "wd_ms": FieldSpec("int", 1, 60_000, required=False, unit="ms", doc="watchdog timeout"),
+        "grip": FieldSpec("bool", required=False, doc="true: the MCU has a gripper (obeys grip)"),
     },
 }
 """Every message type and its fields besides ``seq`` and ``t`` (which every frame carries)."""
@@ -472,8 +479,9 @@ def _finite_speed(name: str, value: Any) -> float:
 class SerialLink:
     """The host (Pi) end of the link: stop-and-wait requests, telemetry collection, counters.
 
-    Each request (``cmd``, ``ping``, ``stop``) gets the next sequence number and is written; the
-    link then reads until the MCU's ``ack`` for that seq arrives (True) or ``ack_timeout`` passes.
+    Each request (``cmd``, ``grip``, ``ping``, ``stop``) gets the next sequence number and is
+    written; the link then reads until the MCU's ``ack`` for that seq arrives (True) or
+    ``ack_timeout`` passes.
     On a ``nak`` (for that seq, or -1 = "an unreadable frame") it resends at once; on a timeout it
     resends; after ``retries`` resends it gives up (False). Resends reuse the seq, so the MCU applies
     the request once even when only the ack was lost. Acks for other seqs (stale, or duplicates of an
@@ -591,6 +599,22 @@ class SerialLink:
             ValueError: a speed is not a finite number.
         """
         return self._request("cmd", l=_finite_speed("left", left), r=_finite_speed("right", right))
+
+    def grip(self, close: bool) -> bool:
+        """Closes (``True``: grab) or opens (``False``: release) the gripper; True once acknowledged.
+
+        Like every request it is applied at most once however often it is resent, and it feeds the
+        watchdog (without restarting stopped motors). Whether an item was actually taken is not in
+        the ack (the MCU acks before the servo has moved): read ``hold`` in the next ``state``.
+        Sending ``True`` again after a close that caught nothing re-tries the grab. An MCU whose
+        ``hello`` lacks ``"grip": true`` has no gripper and acks the request without doing anything.
+
+        Raises:
+            ValueError: ``close`` is not a bool (a truthy number would be an easy slip here).
+        """
+        if not isinstance(close, bool):
+            raise ValueError(f"close must be True or False, got {_show(close)}")
+        return self._request("grip", close=close)
 
     def ping(self) -> bool:
         """Keeps the watchdog fed without changing speeds; the MCU answers with ack and ``hello``."""
@@ -760,10 +784,18 @@ class McuProtocol:
       (its ack was lost): acked again, not applied again;
     * a corrupted or malformed frame gets a ``nak`` (with its seq when it could be trusted, else -1)
       so the host resends at once rather than waiting for its timeout;
-    * the watchdog: when no new ``cmd``, ``ping`` or ``stop`` arrives for ``watchdog_s`` seconds the
-      wheel speeds drop to 0 and ``wd`` becomes true, until the next ``cmd`` (or ``stop``). A
-      ``ping`` keeps the watchdog fed but does not restart stopped motors. The MCU boots with the
-      watchdog tripped: the motors wait for the host's first command.
+    * the watchdog: when no new host frame (``cmd``, ``grip``, ``ping`` or ``stop``) arrives for
+      ``watchdog_s`` seconds the wheel speeds drop to 0 and ``wd`` becomes true, until the next
+      ``cmd`` (or ``stop``). A ``ping`` or ``grip`` keeps the watchdog fed but does not restart
+      stopped motors. The MCU boots with the watchdog tripped: the motors wait for the host's first
+      command. The watchdog leaves the gripper alone: a robot that lost its host keeps its item
+      rather than dropping it wherever it stopped;
+    * the gripper: each applied ``grip`` sets :attr:`gripper_closed`, bumps :attr:`grip_commands`
+      and calls ``on_grip(close)``, once per frame (a resend is not applied, so the servo is not
+      driven twice). A ``close: true`` while already closed is applied too (a new seq is a new
+      request): it is how the host re-tries a grab that closed on nothing. What was grabbed is the
+      owner's business (a break-beam on the robot); it reports it through ``hold`` in
+      :meth:`state_frame`.
 
     Not thread-safe. Time comes from ``clock`` (seconds; uptime counts from construction), so tests
     and the simulator can drive it.
@@ -773,7 +805,10 @@ class McuProtocol:
         max_wheel_speed: wheel speeds are clamped to +-this (m/s).
         clock: monotonic seconds.
         hello: fields of the ``hello`` frame besides ``seq``, ``t`` and ``ms`` (must include
-            ``ang``); None to send no hello.
+            ``ang``; add ``"grip": True`` when there is a gripper); None to send no hello.
+        on_grip: called with ``close`` once per applied ``grip`` frame, inside :meth:`feed` /
+            :meth:`handle_line` and before the ack is built (so the grab has happened by the time
+            the host sees its ack). None: the owner polls :attr:`grip_commands` instead.
     """
 
     def __init__(
@@ -783,6 +818,7 @@ class McuProtocol:
         max_wheel_speed: float = 0.3,
         clock: Callable[[], float] = time.monotonic,
         hello: Mapping[str, Any] | None = None,
+        on_grip: Callable[[bool], None] | None = None,
     ) -> None:
         if not _is_number(watchdog_s) or not 0 < watchdog_s < math.inf:
             raise ValueError(f"watchdog_s must be a positive number of seconds, got {watchdog_s!r}")
@@ -803,6 +839,9 @@ class McuProtocol:
         self._last_seq: int | None = None
         self._seq = 0
         self._drop = 0
+        self._on_grip = on_grip
+        self._gripper_closed = False  # the servo boots open
+        self._grip_commands = 0
         self._counts = dict.fromkeys(
             (
                 "received",
@@ -838,6 +877,24 @@ class McuProtocol:
     def watchdog_tripped(self) -> bool:
         """Whether the watchdog holds the motors stopped (the ``wd`` telemetry field)."""
         return self._tripped
+
+    @property
+    def gripper_closed(self) -> bool:
+        """The last commanded gripper state: True after a ``grip`` with ``close: true``.
+
+        False at boot (the servo starts open). Says what was commanded, not whether anything is
+        held: that is the ``hold`` field, which the owner supplies to :meth:`state_frame`.
+        """
+        return self._gripper_closed
+
+    @property
+    def grip_commands(self) -> int:
+        """How many ``grip`` frames were applied (resends excluded).
+
+        For owners without an ``on_grip`` callback: a change since the last look means a new
+        command to carry out, even when it repeats the previous state (a re-tried grab).
+        """
+        return self._grip_commands
 
     def uptime_ms(self) -> int:
         """Milliseconds since construction, wrapping at 2**32 like the firmware's ``millis()``."""
@@ -917,11 +974,25 @@ class McuProtocol:
             raise RuntimeError("this McuProtocol was made without hello fields")
         return self.frame("hello", ms=self.uptime_ms(), **self._hello)
 
-    def state_frame(self, enc_l: int, enc_r: int, tof: list[float]) -> bytes:
-        """A ``state`` telemetry frame; ``wd`` and ``ms`` come from the protocol itself."""
-        return self.frame(
-            "state", enc_l=enc_l, enc_r=enc_r, tof=list(tof), wd=self._tripped, ms=self.uptime_ms()
-        )
+    def state_frame(
+        self, enc_l: int, enc_r: int, tof: list[float], hold: bool | None = None
+    ) -> bytes:
+        """A ``state`` telemetry frame; ``wd`` and ``ms`` come from the protocol itself.
+
+        ``hold``: whether the gripper holds an item (the owner's sensor, not the protocol's guess
+        from :attr:`gripper_closed`: a close can catch nothing); None, for an MCU without a
+        gripper, leaves the field out.
+        """
+        fields: dict[str, Any] = {
+            "enc_l": enc_l,
+            "enc_r": enc_r,
+            "tof": list(tof),
+            "wd": self._tripped,
+            "ms": self.uptime_ms(),
+        }
+        if hold is not None:
+            fields["hold"] = hold
+        return self.frame("state", **fields)
 
     def _ack(self, seq: int) -> bytes:
         self._counts["acks"] += 1
@@ -947,3 +1018,8 @@ class McuProtocol:
             self._left = self._right = 0.0
             self._tripped = False
         self._counts["applied"] += 1
+        if t == "grip":
+            self._gripper_closed = msg["close"]
+            self._grip_commands += 1
+            if self._on_grip is not None:
+                self._on_grip(msg["close"])
