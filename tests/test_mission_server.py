@@ -226,6 +226,44 @@ def test_robot_deposits_and_reads_its_patch_which_evaporates(tmp_path: Path) -> 
     run(body())
 
 
+def test_patches_carry_the_neighbours_from_the_other_robots_telemetry(tmp_path: Path) -> None:
+    """The neighbour features come from Mission Control: count within ``neighbour_radius`` of the
+    robot's reported position (itself and robots beyond the radius excluded), and the nearest."""
+    cfg = config(tmp_path, neighbour_radius=1.0)
+
+    async def body() -> None:
+        async with (
+            MissionControl(cfg) as mc,
+            RobotClient(mc.url, "r1", "t1") as a,
+            RobotClient(mc.url, "r2", "t2") as b,
+            RobotClient(mc.url, "slow", "ts") as c,
+        ):
+            assert a.welcome is not None and a.welcome.neighbour_radius == 1.0
+            assert await a.send_telemetry(4.0, 4.0, 0.0)
+            alone = await a.wait_patch()
+            assert (alone.neighbours, alone.nearest) == (0, None)
+            assert await b.send_telemetry(4.6, 4.0, 0.0)  # 0.6 m from a
+            assert await c.send_telemetry(4.0, 5.5, 0.0)  # 1.5 m from a, 1.62 m from b
+            await wait_until(lambda: mc.session_stats("slow") is not None)
+            tick = mc.tick
+            for robot in (a, b, c):  # the next tick's patches see all three poses
+                await robot.send_telemetry(
+                    *{a: (4.0, 4.0), b: (4.6, 4.0), c: (4.0, 5.5)}[robot], 0.0
+                )
+            pa = await a.wait_patch(newer_than=tick + 1)
+            pb = await b.wait_patch(newer_than=tick + 1)
+            pc = await c.wait_patch(newer_than=tick + 1)
+            assert pa.neighbours == 1 and pa.nearest == pytest.approx(0.6, abs=1e-9)
+            assert pb.neighbours == 1 and pb.nearest == pytest.approx(0.6, abs=1e-9)
+            assert (pc.neighbours, pc.nearest) == (0, None)
+            await b.close()  # a closed robot is nobody's neighbour
+            await wait_until(lambda: len(mc._located()) == 2)
+            later = await a.wait_patch(newer_than=mc.tick)
+            assert (later.neighbours, later.nearest) == (0, None)
+
+    run(body())
+
+
 TELE = {"type": "telemetry", "seq": 1, "t": 0, "x": 1, "y": 1, "heading": 0}
 TELE.update({"carrying": False, "v": 0, "omega": 0})
 DEP = {"type": "deposit", "seq": 1, "x": 1, "y": 1, "amount": 0.1}

@@ -45,17 +45,23 @@ Robot → server
 
 Server → robot
 --------------
-``welcome`` — :class:`Welcome` ``{robot_id, arena_size, grid_size, patch_radius, tick_hz}``
+``welcome`` — :class:`Welcome` ``{robot_id, arena_size, grid_size, patch_radius, tick_hz,
+neighbour_radius}``
     Accepts a ``hello``; tells the robot the geometry it needs to read patches: arena side in m,
-    cells per side, the patch radius in cells, and the field's tick rate in Hz.
+    cells per side, the patch radius in cells, the field's tick rate in Hz, and the range in m
+    of the neighbour count its patches carry (so a robot can check they match its policy's).
 ``ack`` — :class:`Ack` ``{seq}``
     A deposit is acknowledged only once it is durable (committed with ``synchronous=FULL``):
     an acked deposit survives a server crash. Until then the robot keeps it for resending.
-``patch`` — :class:`Patch` ``{tick, x0, y0, size, values}``
+``patch`` — :class:`Patch` ``{tick, x0, y0, size, values, neighbours, nearest}``
     The square of ``size × size`` cells (``size = 2·patch_radius + 1``) centred on the robot's
     cell, at field tick ``tick``. ``x0``/``y0`` are the column/row of the first cell and may be
     negative (or the patch may extend past the grid) near a wall; such cells read ``0.0``.
     ``values`` is row-major: ``values[r·size + k]`` is cell ``(y0 + r, x0 + k)``.
+    ``neighbours`` counts the other connected robots within the server's ``neighbour_radius``
+    (m) of the robot's reported position and ``nearest`` is the distance to the closest of them
+    (``null`` when none): the neighbour features of the simulator's observation, which a robot
+    has no sensor for. Both come from the robots' latest telemetry.
 ``error`` — :class:`Error` ``{code, message, field}``
     A refused message. ``code`` is one of :data:`ERROR_CODES` (machine-readable, stable),
     ``message`` is for humans (names the field, the value and what is allowed), ``field`` is the
@@ -237,6 +243,8 @@ class Welcome(_Message, tag="welcome"):
     """Patches are (2·patch_radius + 1)² cells centred on the robot's cell."""
     tick_hz: float
     """Field ticks (deposit/evaporation/diffusion steps) per second."""
+    neighbour_radius: float | None = None
+    """Range in m of the neighbour count sent with each patch (None: the server sends none)."""
 
 
 class Ack(_Message, tag="ack"):
@@ -259,6 +267,11 @@ class Patch(_Message, tag="patch"):
     """Cells per side of the patch, ≥ 1."""
     values: list[float]
     """size·size values; values[r·size + k] is cell (y0 + r, x0 + k)."""
+    neighbours: int = 0
+    """Other connected robots within the server's ``neighbour_radius`` of this one (from their
+    latest telemetry): the simulator's neighbour-count feature, which a robot cannot sense."""
+    nearest: float | None = None
+    """Distance in m to the nearest other robot within ``neighbour_radius``, None if none."""
 
     def __post_init__(self) -> None:
         """A patch whose values do not fill the square is a server bug; refuse to build it."""

@@ -317,6 +317,10 @@ class MissionConfig:
     """Largest |telemetry.v| in m/s."""
     max_turn_rate: float = 20.0
     """Largest |telemetry.omega| in rad/s."""
+    neighbour_radius: float = 2.0
+    """Range in m of the neighbour count and nearest distance sent with each patch (set it to
+    the policy's ``SimParams.neighbour_radius``, scaled to the arena, as ``stigmax robot``
+    prints it)."""
     dashboard_hz: float = 4.0
     """Dashboard frames per second."""
     dashboard_max_cells: int = 128
@@ -363,6 +367,7 @@ class MissionConfig:
         _check_int("max_message_bytes", self.max_message_bytes, 256, 1 << 20)
         _check_float("max_speed", self.max_speed, 0.0, lo_open=True)
         _check_float("max_turn_rate", self.max_turn_rate, 0.0, lo_open=True)
+        _check_float("neighbour_radius", self.neighbour_radius, 0.0)
         _check_float("dashboard_hz", self.dashboard_hz, 0.0, 60.0, lo_open=True)
         _check_int("dashboard_max_cells", self.dashboard_max_cells, 8, 2048)
         _check_int("deposit_batch", self.deposit_batch, 1, 1 << 16)
@@ -475,6 +480,12 @@ def _patch_values(host: np.ndarray, row: int, col: int, radius: int) -> np.ndarr
 def _cell_of(value: float, cell: np.float32, n: int) -> int:
     """Cell index of a coordinate, computed in float32 like :func:`field.point_to_cell`."""
     return min(max(int(np.floor(np.float32(value) / cell)), 0), n - 1)
+
+
+def _neighbour_summary(dist: np.ndarray, radius: float) -> tuple[int, float | None]:
+    """``(count, nearest)`` of the distances within ``radius`` (nearest None when none are)."""
+    near = dist[dist <= radius]
+    return int(near.size), (float(near.min()) if near.size else None)
 
 
 def _downsample(host: np.ndarray, max_cells: int) -> np.ndarray:
@@ -1029,7 +1040,7 @@ class MissionControl:
         await asyncio.to_thread(store.save_snapshot, self._host[None], self._tick, last_id)
         self._stats["resets"] += 1
 
-    def _patch_bytes(self, pose: Telemetry) -> bytes:
+    def _patch_bytes(self, pose: Telemetry, neighbours: int, nearest: float | None) -> bytes:
         g, r = self.config.grid_size, self.config.patch_radius
         col = _cell_of(pose.x, self._cell, g)
         row = _cell_of(pose.y, self._cell, g)
@@ -1041,14 +1052,33 @@ class MissionControl:
                 y0=row - r,
                 size=2 * r + 1,
                 values=values.ravel().tolist(),
+                neighbours=neighbours,
+                nearest=nearest,
             )
         )
 
+    def _located(self) -> list[tuple[_RobotSession, Telemetry]]:
+        """Open sessions that have sent a pose, with that pose."""
+        return [(s, s.pose) for s in self._sessions.values() if s.pose is not None and not s.closed]
+
+    def _neighbours_of(self, session: _RobotSession, me: Telemetry) -> tuple[int, float | None]:
+        """One robot's neighbour count and nearest distance (the on-demand patch's)."""
+        d = np.array(
+            [math.hypot(p.x - me.x, p.y - me.y) for s, p in self._located() if s is not session]
+        )
+        return _neighbour_summary(d, self.config.neighbour_radius)
+
     def _publish_patches(self) -> None:
-        for s in self._sessions.values():
-            if s.pose is not None and not s.closed:
-                s.offer(self._patch_bytes(s.pose))
-                s.want_patch = False
+        located = self._located()
+        if not located:
+            return
+        xy = np.array([(p.x, p.y) for _, p in located])
+        dist = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+        np.fill_diagonal(dist, np.inf)  # a robot is not its own neighbour
+        radius = self.config.neighbour_radius
+        for (s, pose), row in zip(located, dist, strict=True):
+            s.offer(self._patch_bytes(pose, *_neighbour_summary(row, radius)))
+            s.want_patch = False
 
     # ------------------------------------------------------------------ controls
 
@@ -1204,6 +1234,7 @@ class MissionControl:
                 grid_size=cfg.grid_size,
                 patch_radius=cfg.patch_radius,
                 tick_hz=float(cfg.tick_hz),
+                neighbour_radius=float(cfg.neighbour_radius),
             )
         )
 
@@ -1280,7 +1311,9 @@ class MissionControl:
                 await self._on_deposit(session, msg)
             elif isinstance(msg, PatchRequest):
                 if session.pose is not None:
-                    session.offer(self._patch_bytes(session.pose))
+                    session.offer(
+                        self._patch_bytes(session.pose, *self._neighbours_of(session, session.pose))
+                    )
                 else:  # no position yet: the patch follows the first telemetry
                     session.want_patch = True
             elif isinstance(msg, Bye):
@@ -1307,7 +1340,7 @@ class MissionControl:
         view.carrying, view.v, view.last_seen_tick = msg.carrying, msg.v, self._tick
         if session.want_patch:
             session.want_patch = False
-            session.offer(self._patch_bytes(msg))
+            session.offer(self._patch_bytes(msg, *self._neighbours_of(session, msg)))
         store = self._store
         assert store is not None
         await asyncio.to_thread(
