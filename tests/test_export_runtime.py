@@ -136,6 +136,8 @@ def test_exported_run_matches_flax_over_a_rollout(tiny_run: Path, tmp_path: Path
     step = flax_step(actor, ts.actor_params)
     params_np = jax.tree_util.tree_map(np.asarray, ts.actor_params)
     robots = [R.OnnxPolicy(path) for _ in range(env.num_agents)]  # one per agent, own state
+    # The export carries the training env's constants, so a robot builds the same observation.
+    assert robots[0].sim_params == R.SimParams.from_env(env)
     obs, state = jax.jit(env.reset)(jax.random.key(3))
     env_step = jax.jit(env.step)
     h_f = np.asarray(actor.initialize_carry(env.num_agents))

@@ -322,6 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
         "mission-control", help="serve the shared pheromone field to robots, with a live dashboard"
     )
     sub.add_parser("export", help="export a trained policy to ONNX (--onnx FILE [--int8])")
+    sub.add_parser("robot", help="run a policy on a real robot or on simulated robots")
 
     p = sub.add_parser("bench", help="benchmarks: sim")
     p.add_argument("what", choices=["sim"])
@@ -357,6 +358,10 @@ def main(argv: list[str] | None = None) -> int:
         from stigmax.export import main_export
 
         return int(main_export(argv[1:]) or 0)
+    if argv[:1] == ["robot"]:
+        from stigmax.robot.cli import main_robot
+
+        return int(main_robot(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     from stigmax.jaxcache import enable_compilation_cache
 

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import os
 import sys
@@ -669,6 +670,7 @@ def export_onnx(
     spec = actor_spec(actor, obs_dim)
     params_np = _to_numpy(params)
     meta = {"env": str(setup.config["env"]), "source_run": str(run_dir.resolve())}
+    meta.update(_sim_params_meta(setup.env))
     model = build_onnx_model(spec, params_np, meta)
     float_bytes = model.SerializeToString()
     sess_f = session(float_bytes)
@@ -737,6 +739,17 @@ def export_onnx(
     report.int8_bytes = len(q_bytes)
     atomic_write_bytes(path, q_bytes)
     return report
+
+
+def _sim_params_meta(env: Any) -> dict[str, str]:
+    """``{"sim_params": JSON}`` of a foraging env, so the robot runtime builds the observation
+    with the constants the policy was trained with; empty for other envs."""
+    from stigmax.robot.runtime import SimParams
+
+    unwrapped = getattr(env, "unwrapped", env)
+    if getattr(unwrapped, "env_id", None) != "foraging-v0":
+        return {}
+    return {"sim_params": json.dumps(SimParams.from_env(unwrapped).to_dict())}
 
 
 def _to_numpy(params: Any) -> Any:

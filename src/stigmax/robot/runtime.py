@@ -28,6 +28,7 @@ does not; :meth:`SimParams.from_env` imports the simulator lazily.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -83,6 +84,7 @@ class SimParams:
         nest: nest centre ``(x, y)``.
         nest_radius: nest radius.
         food_sense_radius: range of the food sensor.
+        pickup_radius: reach of the gripper: an item this close is picked up.
         ray_range: range the proximity rays are normalised by.
         neighbour_radius: range of the neighbour count.
         speed: forward move per step.
@@ -93,6 +95,9 @@ class SimParams:
         pheromone_scale: ``s`` of the reading ``c / (c + s)``.
         pheromone_enabled: False reads the pheromone features as 0.
         deposit_amount: pheromone laid per deposit action (sent to Mission Control).
+        evaporation: share of the field lost per step (Mission Control's, per tick).
+        diffusion: diffusion rate per step (Mission Control's, per tick).
+        agent_radius: the simulated body's radius (the simulated robots' size).
         dt: control period, seconds per policy step.
     """
 
@@ -101,6 +106,7 @@ class SimParams:
     nest: tuple[float, float] = (10.0, 10.0)
     nest_radius: float = 1.5
     food_sense_radius: float = 2.5
+    pickup_radius: float = 0.5
     ray_range: float = 3.0
     neighbour_radius: float = 2.0
     speed: float = 0.25
@@ -111,6 +117,9 @@ class SimParams:
     pheromone_scale: float = 1.0
     pheromone_enabled: bool = True
     deposit_amount: float = 1.0
+    evaporation: float = 0.01
+    diffusion: float = 0.05
+    agent_radius: float = 0.2
     dt: float = 1.0
 
     @property
@@ -138,6 +147,7 @@ class SimParams:
             nest=(size / 2.0, size / 2.0),
             nest_radius=float(p.nest_radius),
             food_sense_radius=float(p.food_sense_radius),
+            pickup_radius=float(p.pickup_radius),
             ray_range=float(p.ray_range),
             neighbour_radius=float(c.neighbour_radius),
             speed=float(p.speed),
@@ -148,8 +158,45 @@ class SimParams:
             pheromone_scale=float(p.pheromone_scale),
             pheromone_enabled=bool(p.pheromone_enabled),
             deposit_amount=float(p.deposit_amount),
+            evaporation=float(p.evaporation),
+            diffusion=float(p.diffusion),
+            agent_radius=float(c.agent_radius),
             dt=float(dt),
         )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as JSON-ready values (what an ONNX export stores as ``sim_params``)."""
+        out = dataclasses.asdict(self)
+        out["nest"] = list(self.nest)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SimParams:
+        """The inverse of :meth:`to_dict`; unknown keys are refused, naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown SimParams field(s) {unknown}; allowed: {sorted(names)}")
+        values = dict(data)
+        if "nest" in values:
+            values["nest"] = tuple(float(v) for v in values["nest"])
+        return cls(**values)
+
+    def mission_config(self) -> dict[str, Any]:
+        """The :class:`~stigmax.mission.server.MissionConfig` fields that make Mission Control's
+        field the simulator's: same arena and grid, one tick per policy step with the step's
+        evaporation and diffusion, the neighbour range, and a patch one cell wider than the
+        antennae need (so a patch one tick old still covers the robot)."""
+        return {
+            "arena_size": self.arena_size,
+            "grid_size": self.grid_size,
+            "patch_radius": self.patch_radius + 1,
+            "tick_hz": 1.0 / self.dt,
+            "evaporation": self.evaporation,
+            "diffusion": self.diffusion,
+            "max_deposit": max(self.deposit_amount, 1e-6),
+            "neighbour_radius": self.neighbour_radius,
+        }
 
     def scaled(self, length: float, dt: float | None = None) -> SimParams:
         """Every length (and ``speed``) multiplied by ``length``; angles, the grid size and the
@@ -163,10 +210,12 @@ class SimParams:
             nest=(self.nest[0] * length, self.nest[1] * length),
             nest_radius=self.nest_radius * length,
             food_sense_radius=self.food_sense_radius * length,
+            pickup_radius=self.pickup_radius * length,
             ray_range=self.ray_range * length,
             neighbour_radius=self.neighbour_radius * length,
             speed=self.speed * length,
             antenna_length=self.antenna_length * length,
+            agent_radius=self.agent_radius * length,
             dt=self.dt if dt is None else float(dt),
         )
 
@@ -533,6 +582,11 @@ class OnnxPolicy:
         self.nvec = tuple(int(n) for n in meta.get("action_nvec", "5,2").split(","))
         self.h = np.zeros((1, self.hidden), np.float32)
         self.logits: np.ndarray | None = None
+        raw = meta.get("sim_params")
+        self.sim_params: SimParams | None = (
+            SimParams.from_dict(json.loads(raw)) if raw is not None else None
+        )
+        """The training env's constants (unscaled, dt 1), if the export recorded them."""
 
     def reset(self) -> None:
         """Zeroes the hidden state."""
@@ -693,6 +747,10 @@ class RuntimeConfig:
         contact_distance: a ToF reading at or below this (m, from the robot's centre) counts as
             touching a wall or obstacle; a *new* touch is the ``collided`` feature.
         start_pose: the odometry's initial pose (the robot is placed in the nest, as in training).
+        auto_grip: drive the gripper by the simulator's rules when the MCU has one (its ``hello``
+            says ``grip``, or its ``state`` reports ``hold``): close when not holding and the food
+            detector sees an item within ``pickup_radius``; open when holding inside the nest
+            (by odometry). The policy only chooses moves and deposits, as in training.
     """
 
     wheel_base: float | None = None
@@ -702,6 +760,7 @@ class RuntimeConfig:
     tof_max_range: float = math.inf
     contact_distance: float = 0.0
     start_pose: tuple[float, float, float] | None = None
+    auto_grip: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -716,6 +775,7 @@ class StepResult:
         acked: whether the MCU acknowledged it.
         deposited: whether a deposit was sent to Mission Control.
         pose: the odometry pose after the update.
+        grip: the gripper command sent this step: True close, False open, None none.
     """
 
     acted: bool
@@ -725,6 +785,7 @@ class StepResult:
     acked: bool
     deposited: bool
     pose: tuple[float, float, float]
+    grip: bool | None = None
 
 
 class RobotRuntime:
@@ -752,6 +813,10 @@ class RobotRuntime:
         food_sensor: returns the food detector's :class:`FoodReading` (or None) when called.
         carrying_sensor: returns whether the gripper holds an item.
         bump_sensor: returns True while a bumper is pressed (or-ed with the ToF contact test).
+        position_fix: returns an absolute ``(x, y)`` when one is available (a nest beacon, an
+            overhead tracker), else None; the odometry position is reset to it (the heading is
+            kept). The simulator resets odometry to the true position inside the nest: a beacon
+            there gives the robot the same information.
     """
 
     def __init__(
@@ -765,6 +830,7 @@ class RobotRuntime:
         food_sensor: Callable[[], FoodReading | None] | None = None,
         carrying_sensor: Callable[[], bool] | None = None,
         bump_sensor: Callable[[], bool] | None = None,
+        position_fix: Callable[[], tuple[float, float] | None] | None = None,
     ) -> None:
         self.policy = policy
         self.builder = builder
@@ -774,6 +840,7 @@ class RobotRuntime:
         self.food_sensor = food_sensor
         self.carrying_sensor = carrying_sensor
         self.bump_sensor = bump_sensor
+        self.position_fix = position_fix
         self.hello: dict[str, Any] | None = None
         self.state: dict[str, Any] | None = None
         self.odometry: Odometry | None = None
@@ -860,6 +927,10 @@ class RobotRuntime:
             return StepResult(False, None, None, (0.0, 0.0), acked, False, pose)
         odo = self._ensure_odometry()
         x, y, heading = odo.update(int(self.state["enc_l"]), int(self.state["enc_r"]))
+        fix = self.position_fix() if self.position_fix is not None else None
+        if fix is not None:
+            x, y = float(fix[0]), float(fix[1])
+            odo.reset((x, y, heading))
         rays = self._rays(self.state["tof"])
         seen = [d for d in rays if d is not None]
         touching = bool(seen) and min(seen) <= self.config.contact_distance
@@ -867,7 +938,11 @@ class RobotRuntime:
             touching = touching or bool(self.bump_sensor())
         collided = touching and not self._touching
         self._touching = touching
-        carrying = bool(self.carrying_sensor()) if self.carrying_sensor else False
+        hold = self.state.get("hold")
+        if hold is not None:  # the gripper's own sensor wins over an external one
+            carrying = bool(hold)
+        else:
+            carrying = bool(self.carrying_sensor()) if self.carrying_sensor else False
         food = self.food_sensor() if self.food_sensor else None
         neighbours = patch = None
         if self.client is not None:
@@ -898,6 +973,7 @@ class RobotRuntime:
         acked = self.link.send_command(left, right)
         # The speed features are the commanded (v, ω) of the move, as the simulator records them.
         self._v, self._w = (left + right) / 2.0, (right - left) / wheel_base
+        grip = self._grip(carrying, food, x, y)
         deposited = False
         if self.client is not None:
             cx = min(max(x, 0.0), p.arena_size)
@@ -907,7 +983,25 @@ class RobotRuntime:
                 deposited = True
             self.client.telemetry(cx, cy, heading, carrying, self._v, self._w)
         self.steps += 1
-        return StepResult(True, obs, action, (left, right), acked, deposited, (x, y, heading))
+        return StepResult(True, obs, action, (left, right), acked, deposited, (x, y, heading), grip)
+
+    def _grip(self, carrying: bool, food: FoodReading | None, x: float, y: float) -> bool | None:
+        """The simulator's pick-up and delivery rules, sent to the gripper (see ``auto_grip``)."""
+        has_gripper = bool((self.hello or {}).get("grip")) or "hold" in (self.state or {})
+        grip_fn = getattr(self.link, "grip", None)
+        if not (self.config.auto_grip and has_gripper and grip_fn is not None):
+            return None
+        p = self.builder.params
+        if carrying:
+            if math.hypot(x - p.nest[0], y - p.nest[1]) > p.nest_radius:
+                return None
+            close = False
+        elif food is not None and food.count > 0 and food.distance <= p.pickup_radius:
+            close = True
+        else:
+            return None
+        grip_fn(close)
+        return close
 
     def run(self, steps: int | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         """Steps every ``dt`` seconds (``steps`` times, or until interrupted)."""

@@ -1,0 +1,238 @@
+"""``stigmax robot``: run a policy on a real robot, or on a swarm of simulated ones.
+
+Real robot (on its Raspberry Pi, the ESP32 on a UART)::
+
+    stigmax robot --policy policy.onnx --serial /dev/ttyAMA0 --id r1 --token-file r1.token \\
+        --server ws://mission-control:8765/robot --arena-size 2 --dt 0.1
+
+Simulated robots (each a full runtime + serial link + Mission Control link, against a
+simulated ESP32 on a pseudo-terminal and a shared simulated food world)::
+
+    stigmax robot --policy rules --simulated 10 --tokens tokens.yaml \\
+        --server ws://127.0.0.1:8765/robot --arena-size 2 --dt 0.1 --duration 60
+
+``--print-mission-config`` prints the Mission Control settings that match the policy at this
+scale and control period (pass them to ``stigmax mission-control --config``); a robot refuses a
+server whose geometry differs.
+
+The policy is ``rules`` (the scripted ant rules) or an ONNX file from ``stigmax export`` (it
+carries the constants of the env it was trained in). The simulated world is ``foraging-v0``'s
+default layout for ``--seed``, scaled to ``--arena-size``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import math
+import os
+import signal
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from stigmax.robot.runtime import OnnxPolicy, RobotPolicy, RulesPolicy, SimParams
+
+__all__ = ["build_parser", "load_policy_factory", "main_robot", "robot_params"]
+
+TOKEN_ENV = "STIGMAX_ROBOT_TOKEN"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Arguments of ``stigmax robot``."""
+    p = argparse.ArgumentParser(
+        prog="stigmax robot",
+        description="Run a foraging policy on a real robot or on simulated robots.",
+    )
+    p.add_argument("--policy", required=True, help="'rules' or an ONNX file (stigmax export)")
+    p.add_argument("--server", help="Mission Control robot URL, ws://HOST:PORT/robot")
+    p.add_argument(
+        "--arena-size",
+        type=float,
+        help="side of the real (or simulated) arena in m (default: the policy's, 20 m)",
+    )
+    p.add_argument("--dt", type=float, default=0.1, help="control period in s (default 0.1)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--seed", type=int, default=0, help="simulated layout and noise seed")
+    p.add_argument(
+        "--print-mission-config",
+        action="store_true",
+        help="print the matching Mission Control settings (JSON) and exit",
+    )
+    real = p.add_argument_group("a real robot")
+    real.add_argument("--serial", metavar="PORT", help="the ESP32's serial port")
+    real.add_argument("--baud", type=int, default=115200)
+    real.add_argument("--id", dest="robot_id", help="this robot's id")
+    real.add_argument("--token-file", help=f"file holding the robot's token (or ${TOKEN_ENV})")
+    real.add_argument(
+        "--food-sensor",
+        metavar="MODULE:FUNC",
+        help="a callable returning a stigmax.robot.runtime.FoodReading or None (your camera)",
+    )
+    sim = p.add_argument_group("simulated robots")
+    sim.add_argument("--simulated", type=int, metavar="N", help="run N simulated robots")
+    sim.add_argument("--tokens", metavar="FILE", help="YAML/JSON robot_id -> token (first N)")
+    sim.add_argument("--until-delivered", type=int, help="stop once this many items are home")
+    p.add_argument("--log-level", default="WARNING", help="Python logging level")
+    return p
+
+
+def load_policy_factory(spec: str) -> tuple[Callable[[int], RobotPolicy], SimParams]:
+    """``(i -> policy, the policy's unscaled SimParams)`` for ``rules`` or an ONNX file."""
+    if spec == "rules":
+        base = SimParams()
+        return (lambda i: RulesPolicy(antenna_angle=base.antenna_angle, seed=i)), base
+    path = Path(spec)
+    if path.suffix != ".onnx" or not path.is_file():
+        raise ValueError(f"--policy {spec!r}: allowed are 'rules' or an existing .onnx file")
+    first = OnnxPolicy(path)
+    base = first.sim_params or SimParams()
+
+    def factory(i: int) -> RobotPolicy:
+        return first if i == 0 else OnnxPolicy(path)
+
+    return factory, base
+
+
+def robot_params(base: SimParams, arena_size: float | None, dt: float) -> SimParams:
+    """The policy's constants at the robots' scale and control period."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"--dt must be > 0 s, got {dt!r}")
+    size = base.arena_size if arena_size is None else arena_size
+    if not (math.isfinite(size) and size > 0):
+        raise ValueError(f"--arena-size must be > 0 m, got {arena_size!r}")
+    return base.scaled(size / base.arena_size, dt=dt)
+
+
+def _read_tokens(path: str) -> dict[str, str]:
+    from stigmax.mission.server import load_tokens
+
+    return dict(load_tokens(path))
+
+
+def _robot_token(args: argparse.Namespace) -> str:
+    if args.token_file:
+        token = Path(args.token_file).read_text(encoding="utf-8").strip()
+    else:
+        token = os.environ.get(TOKEN_ENV, "")
+    if not token:
+        raise ValueError(f"no token: give --token-file FILE or set ${TOKEN_ENV}")
+    return token
+
+
+def _food_sensor(spec: str | None) -> Callable[[], Any] | None:
+    if spec is None:
+        return None
+    module, _, name = spec.partition(":")
+    if not module or not name:
+        raise ValueError(f"--food-sensor {spec!r}: allowed form is MODULE:FUNC")
+    fn = getattr(importlib.import_module(module), name, None)
+    if not callable(fn):
+        raise ValueError(f"--food-sensor {spec!r}: {module} has no callable {name!r}")
+    return fn
+
+
+def _run_simulated(args: argparse.Namespace, factory: Any, params: SimParams) -> int:
+    from stigmax import make
+    from stigmax.robot.swarm import run_simulated_swarm
+    from stigmax.robot.world import Layout
+
+    n = args.simulated
+    if n < 1:
+        raise ValueError(f"--simulated must be >= 1 robots, got {n}")
+    if args.duration is None and args.until_delivered is None:
+        raise ValueError("simulated robots need --duration S or --until-delivered K")
+    if args.tokens:
+        tokens = _read_tokens(args.tokens)
+    elif args.server is None:
+        tokens = {f"sim{i}": "" for i in range(n)}
+    else:
+        raise ValueError("--simulated with --server needs --tokens FILE (robot_id -> token)")
+    if len(tokens) < n:
+        raise ValueError(f"--tokens {args.tokens} holds {len(tokens)} robots, --simulated {n}")
+    chosen = dict(list(tokens.items())[:n])
+    layout = Layout.from_env(
+        make("foraging-v0"), seed=args.seed, scale=params.arena_size / SimParams().arena_size
+    )
+
+    def progress(world: Any, seconds: float) -> None:
+        print(f"{seconds:6.1f} s  delivered {world.delivered:3d}  picked up {world.pickups:3d}")
+
+    result = run_simulated_swarm(
+        args.server,
+        chosen,
+        factory,
+        params,
+        layout,
+        duration_s=args.duration,
+        until_delivered=args.until_delivered,
+        seed=args.seed,
+        progress=progress,
+    )
+    print(result.summary())
+    for err in result.errors:
+        print(f"error: {err}", file=sys.stderr)
+    return 1 if result.errors or result.unacked else 0
+
+
+def _run_real(args: argparse.Namespace, factory: Any, params: SimParams) -> int:
+    from stigmax.robot.runtime import ObservationBuilder, RobotRuntime, RuntimeConfig
+    from stigmax.robot.serial_link import open_link
+
+    if not args.robot_id:
+        raise ValueError("a real robot needs --id ROBOT_ID")
+    mission = None
+    if args.server:
+        from stigmax.robot.mission_link import MissionLink
+
+        mission = MissionLink(args.server, args.robot_id, _robot_token(args))
+        mission.connect()
+        mission.check_params(params)
+    link = open_link(args.serial, args.baud)
+    link.ping()
+    runtime = RobotRuntime(
+        factory(0),
+        ObservationBuilder(params),
+        link,
+        mission,
+        config=RuntimeConfig(contact_distance=params.agent_radius * 1.05),
+        food_sensor=_food_sensor(args.food_sensor),
+    )
+    steps = None if args.duration is None else max(1, round(args.duration / params.dt))
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        runtime.run(steps)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        link.stop()  # motors off before anything else
+        link.close()
+        if mission is not None:
+            left = mission.close()
+            if left:
+                print(f"warning: {left} deposits were never acknowledged", file=sys.stderr)
+    print(f"{runtime.steps} control steps; serial {link.stats}")
+    return 0
+
+
+def main_robot(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``stigmax robot``; errors print one line and return 2."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    try:
+        factory, base = load_policy_factory(args.policy)
+        params = robot_params(base, args.arena_size, args.dt)
+        if args.print_mission_config:
+            print(json.dumps(params.mission_config(), indent=2))
+            return 0
+        if (args.simulated is None) == (args.serial is None):
+            raise ValueError("give exactly one of --serial PORT (a real robot) or --simulated N")
+        if args.simulated is not None:
+            return _run_simulated(args, factory, params)
+        return _run_real(args, factory, params)
+    except (ValueError, OSError, RuntimeError) as exc:
+        print(f"stigmax robot: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,202 @@
+"""The physical world behind simulated robots: food items, the nest and obstacles, shared by all.
+
+On a real robot the food detector is a camera and the gripper a servo; a simulated robot needs
+something that knows where the items are, lets only one robot take each, and counts deliveries.
+:class:`FoodWorld` is that: one instance shared by every :class:`~stigmax.robot.esp32_sim.SimulatedEsp32`
+(as their gripper) and every simulated camera (:meth:`FoodWorld.camera`) of a swarm, so two robots
+cannot pick up the same item and every delivery is counted once. It follows the simulator's rules:
+an item within ``pickup_radius`` can be taken, an item released inside the nest is delivered for
+good and one released elsewhere drops where the robot stands; the camera reports the nearest item
+on the ground within ``sense_radius`` and how many it sees, like ``foraging-v0``'s food features.
+
+:meth:`FoodWorld.from_env` lays the items and obstacles out exactly as a ``foraging-v0`` reset
+does (the same key gives the same layout), scaled to the robots' arena. It is thread-safe (one lock):
+each simulated MCU runs on its own thread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from stigmax.robot.runtime import FoodReading
+
+__all__ = ["FoodWorld", "Layout"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """A foraging arena in the robots' metres.
+
+    Attributes:
+        arena_size: side of the square arena.
+        nest: nest centre.
+        nest_radius: nest radius.
+        items: ``(F, 2)`` item positions on the ground at the start.
+        circles: ``(cx, cy, radius)`` circular obstacles.
+        rects: ``(x_min, y_min, x_max, y_max)`` rectangular obstacles.
+    """
+
+    arena_size: float
+    nest: tuple[float, float]
+    nest_radius: float
+    items: np.ndarray
+    circles: tuple[tuple[float, float, float], ...] = ()
+    rects: tuple[tuple[float, float, float, float], ...] = ()
+
+    @classmethod
+    def from_env(cls, env: Any, seed: int = 0, scale: float = 1.0, params: Any = None) -> Layout:
+        """The layout of ``env.reset(PRNGKey(seed))`` (a ``foraging-v0`` env), lengths × ``scale``.
+
+        Imports JAX (the simulator); a robot that runs a real arena never calls it.
+        """
+        import jax
+
+        from stigmax.scenarios.foraging import ON_GROUND
+
+        unwrapped = getattr(env, "unwrapped", env)
+        p = unwrapped.default_params if params is None else params
+        _, state = unwrapped.reset_env(jax.random.PRNGKey(seed), p)
+        status = np.asarray(state.item_status)
+        items = np.asarray(state.items, np.float64)[status == ON_GROUND] * scale
+        obstacles = state.obstacles
+        circles_np = np.asarray(obstacles.circles, np.float64)[np.asarray(obstacles.circle_active)]
+        rects_np = np.asarray(obstacles.rects, np.float64)[np.asarray(obstacles.rect_active)]
+        circles = tuple((c[0] * scale, c[1] * scale, c[2] * scale) for c in circles_np.tolist())
+        rects = tuple(
+            (r[0] * scale, r[1] * scale, r[2] * scale, r[3] * scale) for r in rects_np.tolist()
+        )
+        size = float(unwrapped.config.arena_size) * scale
+        return cls(
+            arena_size=size,
+            nest=(size / 2.0, size / 2.0),
+            nest_radius=float(p.nest_radius) * scale,
+            items=items,
+            circles=circles,
+            rects=rects,
+        )
+
+
+class FoodWorld:
+    """Items on the ground, carried or delivered; the shared truth of a simulated swarm.
+
+    Implements the :class:`~stigmax.robot.esp32_sim.Gripper` protocol (:meth:`grab`,
+    :meth:`release`) for the simulated MCUs.
+
+    Args:
+        items: ``(F, 2)`` item positions, m.
+        nest: nest centre, m.
+        nest_radius: m; releasing within it delivers.
+        pickup_radius: reach of the gripper, m.
+        sense_radius: range of the camera, m.
+    """
+
+    def __init__(
+        self,
+        items: Sequence[Sequence[float]] | np.ndarray,
+        nest: tuple[float, float],
+        nest_radius: float,
+        pickup_radius: float,
+        sense_radius: float,
+    ) -> None:
+        pts = np.asarray(items, np.float64).reshape(-1, 2)
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("FoodWorld items must be finite (x, y) positions in m")
+        for name, value in (
+            ("nest_radius", nest_radius),
+            ("pickup_radius", pickup_radius),
+            ("sense_radius", sense_radius),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"FoodWorld {name} must be a finite number >= 0 m, got {value!r}")
+        self._items = pts.copy()
+        self._on_ground = np.ones(len(pts), bool)
+        self.nest = (float(nest[0]), float(nest[1]))
+        self.nest_radius = float(nest_radius)
+        self.pickup_radius = float(pickup_radius)
+        self.sense_radius = float(sense_radius)
+        self._lock = threading.Lock()
+        self.delivered = 0
+        """Items released inside the nest so far."""
+        self.pickups = 0
+        """Successful grabs so far."""
+        self.events: list[tuple[str, float, float]] = []
+        """``(kind, x, y)`` of every pickup, drop and delivery, in order."""
+
+    @classmethod
+    def from_layout(cls, layout: Layout, pickup_radius: float, sense_radius: float) -> FoodWorld:
+        """A world with the items of ``layout``."""
+        return cls(layout.items, layout.nest, layout.nest_radius, pickup_radius, sense_radius)
+
+    @property
+    def total(self) -> int:
+        """Items in the world (on the ground, carried or delivered)."""
+        return len(self._items)
+
+    @property
+    def on_ground(self) -> int:
+        """Items on the ground now."""
+        with self._lock:
+            return int(self._on_ground.sum())
+
+    def items_on_ground(self) -> np.ndarray:
+        """``(K, 2)`` positions of the items on the ground (a copy)."""
+        with self._lock:
+            return self._items[self._on_ground].copy()
+
+    # ----------------------------------------------------------------------- the gripper
+    def grab(self, x: float, y: float) -> bool:
+        """Takes the nearest item on the ground within ``pickup_radius`` of ``(x, y)``."""
+        with self._lock:
+            if not self._on_ground.any():
+                return False
+            d2 = np.where(self._on_ground, np.sum((self._items - (x, y)) ** 2, axis=1), np.inf)
+            i = int(np.argmin(d2))
+            if d2[i] > self.pickup_radius**2:
+                return False
+            self._on_ground[i] = False
+            self.pickups += 1
+            self.events.append(("pickup", float(x), float(y)))
+            return True
+
+    def release(self, x: float, y: float) -> None:
+        """Lets go of a carried item: delivered inside the nest, dropped at ``(x, y)`` elsewhere."""
+        with self._lock:
+            if math.hypot(x - self.nest[0], y - self.nest[1]) <= self.nest_radius:
+                self.delivered += 1
+                self.events.append(("delivery", float(x), float(y)))
+                return
+            self._items = np.concatenate([self._items, [[float(x), float(y)]]])
+            self._on_ground = np.concatenate([self._on_ground, [True]])
+            self.events.append(("drop", float(x), float(y)))
+
+    # ----------------------------------------------------------------------- the camera
+    def reading(self, x: float, y: float, heading: float) -> FoodReading | None:
+        """What a food camera at pose ``(x, y, heading)`` reports: the nearest item on the ground
+        within ``sense_radius`` (bearing relative to the heading, positive = left) and how many
+        it sees; None when it sees none."""
+        with self._lock:
+            pts = self._items[self._on_ground]
+        if not len(pts):
+            return None
+        d = np.hypot(pts[:, 0] - x, pts[:, 1] - y)
+        seen = d <= self.sense_radius
+        count = int(seen.sum())
+        if not count:
+            return None
+        i = int(np.argmin(d))
+        bearing = math.atan2(pts[i, 1] - y, pts[i, 0] - x) - heading
+        bearing = (bearing + math.pi) % (2.0 * math.pi) - math.pi
+        return FoodReading(bearing=bearing, distance=float(d[i]), count=count)
+
+    def camera(
+        self, pose: Callable[[], tuple[float, float, float]]
+    ) -> Callable[[], FoodReading | None]:
+        """A food sensor for :class:`~stigmax.robot.runtime.RobotRuntime` reading this world from
+        the robot's *true* pose (``pose()``, e.g. a simulated MCU's), as a camera would."""
+        return lambda: self.reading(*pose())

@@ -1,0 +1,209 @@
+"""End to end on loopback: Mission Control and a swarm of simulated robots forage.
+
+Mission Control runs as its own process (``stigmax mission-control``), as it would on the
+operator's laptop. Each of the 12 robots runs the real stack: :class:`RobotRuntime`, a
+:class:`SerialLink` over a real pseudo-terminal to its own simulated ESP32, and a
+:class:`MissionLink` over a real WebSocket. Ten run the scripted ant rules and must bring food
+home; two run an ONNX export of a (random-weight) recurrent actor, so the exported-policy path
+drives a robot in the same swarm. Half-way through, Mission Control is killed with SIGKILL and
+restarted on the same port and data directory: the robots reconnect, and at the end every deposit
+a robot sent is in the server's log exactly once (nothing acknowledged, or sent, is lost).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import stigmax
+from stigmax.robot.runtime import FEATURES, OnnxPolicy, RobotPolicy, RulesPolicy, SimParams
+from stigmax.robot.swarm import run_simulated_swarm
+from stigmax.robot.world import Layout
+
+N_RULES, N_ONNX = 10, 2
+DT = 0.1
+ARENA = 2.0  # a 2 m table: the 20 m training arena scaled by 0.1
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    """``stigmax mission-control`` in a subprocess, restartable on the same port and data."""
+
+    def __init__(self, config: Path, port: int) -> None:
+        self.config, self.port = config, port
+        self.proc: subprocess.Popen[str] | None = None
+
+    def start(self, timeout: float = 120.0) -> None:
+        cmd = [
+            sys.executable, "-m", "stigmax.cli", "mission-control",
+            "--config", str(self.config), "--port", str(self.port), "--operator-token", "op",
+        ]  # fmt: skip
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        deadline = time.monotonic() + timeout
+        assert self.proc.stdout is not None
+        lines: list[str] = []
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "robots connect to:" in line:
+                # Keep draining its output so the pipe never fills and blocks the server.
+                threading.Thread(target=self.proc.stdout.read, daemon=True).start()
+                return
+        self.proc.kill()
+        raise AssertionError("mission-control did not start:\n" + "".join(lines))
+
+    def kill9(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+@pytest.fixture()
+def mission(tmp_path: Path) -> Iterator[tuple[Server, Path, dict[str, str], SimParams]]:
+    params = SimParams().scaled(ARENA / SimParams().arena_size, dt=DT)
+    tokens = {f"ant{i}": f"secret-{i}" for i in range(N_RULES)}
+    tokens |= {f"net{i}": f"secret-net-{i}" for i in range(N_ONNX)}
+    (tmp_path / "tokens.json").write_text(json.dumps(tokens))
+    data = tmp_path / "mission"
+    config = {
+        **params.mission_config(),
+        "data_dir": str(data),
+        "tokens_file": str(tmp_path / "tokens.json"),
+    }
+    (tmp_path / "mission.json").write_text(json.dumps(config))
+    server = Server(tmp_path / "mission.json", _free_port())
+    server.start()
+    try:
+        yield server, data, tokens, params
+    finally:
+        server.stop()
+
+
+def _random_actor_onnx(path: Path) -> Path:
+    """An ONNX export of an untrained recurrent actor (the export's own builder)."""
+    import jax
+    import jax.numpy as jnp
+
+    from stigmax.export import actor_spec, build_onnx_model
+    from stigmax.nets import Actor
+
+    actor = Actor(num_actions=(5, 2), hidden=16, recurrent=True)
+    dim = len(FEATURES)
+    params = actor.init(
+        jax.random.key(0),
+        actor.initialize_carry(1),
+        jnp.zeros((1, dim)),
+        jnp.zeros((1,), bool),
+        method="step",
+    )
+    params_np = jax.tree_util.tree_map(np.asarray, params)
+    meta = {"sim_params": json.dumps(SimParams().to_dict())}
+    path.write_bytes(build_onnx_model(actor_spec(actor, dim), params_np, meta).SerializeToString())
+    return path
+
+
+def test_simulated_swarm_forages_through_mission_control_and_survives_its_crash(
+    mission: tuple[Server, Path, dict[str, str], SimParams], tmp_path: Path
+) -> None:
+    server, data, tokens, params = mission
+    onnx = _random_actor_onnx(tmp_path / "net.onnx")
+    assert OnnxPolicy(onnx).sim_params == SimParams()  # the export's constants are read back
+
+    def policy(i: int) -> RobotPolicy:
+        if i < N_RULES:
+            return RulesPolicy(antenna_angle=params.antenna_angle, seed=i)
+        return OnnxPolicy(onnx)
+
+    layout = Layout.from_env(stigmax.make("foraging-v0"), seed=0, scale=ARENA / 20.0)
+    crash: dict[str, float] = {}
+
+    def progress(world: object, seconds: float) -> None:
+        # At ~6 s: kill -9, then restart on the same port and data directory.
+        if "killed" not in crash and seconds >= 6.0:
+            server.kill9()
+            crash["killed"] = seconds
+            server.start()
+            crash["restarted"] = seconds
+
+    result = run_simulated_swarm(
+        f"ws://127.0.0.1:{server.port}/robot",
+        tokens,
+        policy,
+        params,
+        layout,
+        duration_s=90.0,
+        until_delivered=4,
+        seed=0,
+        progress=progress,
+    )
+    print(result.summary(), crash)
+    assert not result.errors, result.errors
+    assert "killed" in crash, f"the run ended before the crash: {result.summary()}"
+    assert result.delivered >= 4, result.summary()
+    for r in result.robots:
+        assert r.acted > 0.5 * r.steps > 0, (r.robot_id, r.acted, r.steps)
+        assert r.serial["crc_errors"] == 0 and r.serial["failed"] == 0, r.serial
+        assert r.mcu["ticks"] > 0
+    ants = [r for r in result.robots if r.robot_id.startswith("ant")]
+    assert sum(r.deposits for r in ants) > 0  # the rules lay trails while carrying
+    assert max(r.max_pheromone for r in result.robots) > 0.0  # patches carried the field back
+    assert max(r.max_neighbours for r in result.robots) > 0.0  # and the neighbour counts
+    assert result.unacked == 0, "deposits left un-acknowledged after the restart"
+
+    server.stop()
+    db = sqlite3.connect(f"file:{data / 'mission.sqlite'}?mode=ro", uri=True)
+    try:
+        logged = dict(db.execute("SELECT robot_id, COUNT(*) FROM deposits GROUP BY robot_id"))
+        dupes = db.execute(
+            "SELECT COUNT(*) FROM (SELECT robot_id, seq FROM deposits GROUP BY robot_id, seq "
+            "HAVING COUNT(*) > 1)"
+        ).fetchone()[0]
+    finally:
+        db.close()
+    sent = {r.robot_id: r.deposits for r in result.robots if r.deposits}
+    assert logged == sent  # every deposit sent, across the crash, logged once
+    assert dupes == 0
+    assert os.path.getsize(data / "mission.sqlite") > 0
+
+
+def test_the_robot_stack_imports_without_jax() -> None:
+    """A robot's Raspberry Pi runs the runtime, the links and the CLI without the simulator."""
+    code = (
+        "import sys\n"
+        "import stigmax, stigmax.cli, stigmax.robot.cli, stigmax.robot.runtime\n"
+        "import stigmax.robot.serial_link, stigmax.robot.mission_link, stigmax.robot.swarm\n"
+        "import stigmax.robot.world, stigmax.robot.esp32_sim, stigmax.mission.client\n"
+        "heavy = sorted(m for m in ('jax', 'flax', 'optax') if m in sys.modules)\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
