@@ -428,10 +428,14 @@ def test_buttons_need_the_operator_token_and_drive_the_server(
     on the server and on the page."""
     mc = mission.mc
     dialogs: list[str] = []
+    answers = [False, True]  # Reset asks to confirm: cancel the first, accept the second
 
-    def on_dialog(dialog: Any) -> None:  # the page asks for a missing token with prompt()
+    def on_dialog(dialog: Any) -> None:
         dialogs.append(dialog.type)
-        dialog.dismiss()
+        if answers.pop(0):
+            dialog.accept()
+        else:
+            dialog.dismiss()
 
     page.on("dialog", on_dialog)
     robot = mission.robot("r1")  # no telemetry: nothing but the field is drawn
@@ -446,11 +450,13 @@ def test_buttons_need_the_operator_token_and_drive_the_server(
     def page_tick() -> int:
         return int(page.inner_text("#tick"))
 
-    # No token: the page prompts for one; dismissed, it refuses to send anything.
+    # No token: the page sends nothing, says why and points at the token field (no prompt).
     page.fill("#token", "")
     page.click("#btn-stop")
-    wait_text(page, "#message", re.compile("token", re.IGNORECASE))
-    assert dialogs == ["prompt"]
+    wait_text(page, "#message", re.compile("need the operator token", re.IGNORECASE))
+    assert page.evaluate("document.activeElement.id") == "token"
+    assert dialogs == []
+    assert mission.read(lambda: mc.running) is True
     # Wrong token: the server refuses it (unauthenticated) and the page shows the refusal.
     page.fill("#token", "not-the-token")
     page.click("#btn-stop")
@@ -483,7 +489,10 @@ def test_buttons_need_the_operator_token_and_drive_the_server(
     # Reset: the field is zero on the server and black on the page.
     assert mission.read(mc.total_mass) == pytest.approx(1.0, abs=1e-5)
     assert field_mismatches(page, np.zeros((GRID, GRID), np.float32)) != []
-    page.click("#btn-reset")
+    page.click("#btn-reset")  # cancelled at the confirmation: nothing happens
+    wait_text(page, "#message", "reset cancelled")
+    assert mission.read(mc.total_mass) == pytest.approx(1.0, abs=1e-5)
+    page.click("#btn-reset")  # confirmed
     wait_text(page, "#message", re.compile(r"^reset done at tick \d+$"))
     assert mission.read(mc.total_mass) == 0.0
     assert not mission.read(mc.field).any()
@@ -495,5 +504,22 @@ def test_buttons_need_the_operator_token_and_drive_the_server(
         "control.start": 1,
         "control.reset": 1,
     }
-    assert dialogs == ["prompt"]  # the token field was used, no further prompts
+    assert dialogs == ["confirm", "confirm"]  # only Reset asks, and only to confirm
     assert page.errors == []  # type: ignore[attr-defined]
+
+
+def test_a_lost_link_greys_out_the_last_frame(page: Page, mission: MissionThread) -> None:
+    """When Mission Control goes away, the page must not keep showing the last frame as live."""
+    robot = mission.robot("r1")
+    mission.call(robot.send_telemetry(2.0, 1.5, 0.0))
+    wait_text(page, "#robots-count", "1")
+    wait_text(page, "#running", "running")
+    spot = tuple(int(v) for v in to_canvas(6.0, 6.0))  # no field, no robot there: black
+    before = canvas_pixel(page, *spot)
+    mission.call(mission.mc.stop(), 60.0)
+    wait_text(page, "#status", re.compile("disconnected"))
+    wait_text(page, "#running", "-")
+    wait_text(page, "#robots-count", "-")
+    after = canvas_pixel(page, *spot)
+    assert before[:3] == (0, 0, 0)
+    assert after[:3] == pytest.approx((77, 77, 77), abs=2)  # one 60% grey veil over black

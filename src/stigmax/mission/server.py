@@ -1551,6 +1551,7 @@ td, th { border-bottom: 1px solid #333; padding: 2px 6px; text-align: left; }
   }
   let ws = null;
   let retry = 500;
+  let live = false;                          // a frame is on screen and the link is up
   function say(text) { $("message").textContent = text; }
   function connect() {
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
@@ -1558,6 +1559,12 @@ td, th { border-bottom: 1px solid #333; padding: 2px 6px; text-align: left; }
     ws.onopen = () => { $("status").textContent = "connected"; retry = 500; };
     ws.onclose = () => {
       $("status").textContent = "disconnected, retrying";
+      if (live) {  // the last frame must not pass for live: grey it out once, blank the readouts
+        live = false;
+        ctx.fillStyle = "rgba(128, 128, 128, 0.6)";
+        ctx.fillRect(0, 0, canvas.width, canvas.height);
+        for (const id of ["running", "robots-count"]) $(id).textContent = "-";
+      }
       setTimeout(connect, retry);
       retry = Math.min(2 * retry, 5000);
     };
@@ -1570,6 +1577,7 @@ td, th { border-bottom: 1px solid #333; padding: 2px 6px; text-align: left; }
     };
   }
   function draw(frame) {
+    live = true;
     const f = frame.field;
     const raw = atob(f.data);
     if (heat.width !== f.width || heat.height !== f.height) {
@@ -1608,7 +1616,11 @@ td, th { border-bottom: 1px solid #333; padding: 2px 6px; text-align: left; }
       ctx.fill(); ctx.stroke();
       ctx.restore();
       ctx.fillStyle = "#fff";
-      ctx.fillText(r.id, r.x * s + 10, canvas.height - r.y * s - 10);
+      ctx.font = "12px sans-serif";
+      const w = ctx.measureText(r.id).width;   // keep the label inside the canvas
+      const lx = Math.min(Math.max(r.x * s + 10, 2), canvas.width - w - 2);
+      const ly = Math.min(Math.max(canvas.height - r.y * s - 10, 14), canvas.height - 4);
+      ctx.fillText(r.id, lx, ly);
     }
     $("robots-count").textContent = String(frame.connected);
     $("tick").textContent = String(frame.tick);
@@ -1616,13 +1628,17 @@ td, th { border-bottom: 1px solid #333; padding: 2px 6px; text-align: left; }
     $("peak").textContent = f.max.toPrecision(3);
   }
   function control(action) {
-    let token = $("token").value;
-    if (!token) {
-      token = window.prompt("Operator token for " + action) || "";
-      $("token").value = token;
+    const token = $("token").value;
+    if (!token) {                              // no blocking prompt: point at the field
+      say("the buttons need the operator token: type it in the token field");
+      $("token").focus();
+      return;
     }
-    if (!token) { say("the buttons need the operator token"); return; }
     if (!ws || ws.readyState !== WebSocket.OPEN) { say("not connected"); return; }
+    if (action === "reset" && !window.confirm("Reset clears the whole pheromone field. Reset?")) {
+      say("reset cancelled");
+      return;
+    }
     ws.send(JSON.stringify({ type: "control", action: action, token: token }));
   }
   for (const action of ["start", "stop", "reset"]) {
