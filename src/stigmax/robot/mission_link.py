@@ -9,7 +9,7 @@ the newest patch, the neighbours it carries, and queued deposits and telemetry. 
 client's guarantee (kept and resent until acknowledged, across reconnects).
 
 :meth:`MissionLink.check_params` compares the server's welcome with the policy's
-:class:`~stigmax.robot.runtime.SimParams`: a robot whose arena, grid or neighbour range differs
+:class:`~stigmax.robot.runtime.SimParams`: a robot whose arena, grid, tick rate or neighbour range differs
 from the server's would read a field it was not trained on, so that is refused before it moves.
 """
 
@@ -125,6 +125,12 @@ class MissionLink:
             problems.append(
                 f"patch_radius: server {w.patch_radius} cells, the antennae need at least "
                 f"{params.patch_radius}"
+            )
+        if not math.isclose(w.tick_hz * params.dt, 1.0, rel_tol=1e-3):
+            problems.append(
+                f"tick_hz: server {w.tick_hz} Hz, the policy steps every {params.dt} s (the field "
+                f"must tick once per step, {1.0 / params.dt:g} Hz, to evaporate and diffuse as in "
+                "training)"
             )
         if w.neighbour_radius is not None and not math.isclose(
             w.neighbour_radius, params.neighbour_radius, rel_tol=rtol

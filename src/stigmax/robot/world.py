@@ -82,6 +82,10 @@ class Layout:
         )
 
 
+def _finite(value: object) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+
+
 class FoodWorld:
     """Items on the ground, carried or delivered; the shared truth of a simulated swarm.
 
@@ -104,17 +108,27 @@ class FoodWorld:
         pickup_radius: float,
         sense_radius: float,
     ) -> None:
-        pts = np.asarray(items, np.float64).reshape(-1, 2)
+        pts = np.asarray(items, np.float64)
+        if pts.size == 0:
+            pts = pts.reshape(0, 2)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise ValueError(
+                "FoodWorld items must be an (F, 2) array of (x, y) positions in m, got shape "
+                f"{pts.shape}"
+            )
         if not np.all(np.isfinite(pts)):
             raise ValueError("FoodWorld items must be finite (x, y) positions in m")
+        if len(nest) != 2 or not all(_finite(v) for v in nest):
+            raise ValueError(f"FoodWorld nest must be a finite (x, y) in m, got {nest!r}")
         for name, value in (
             ("nest_radius", nest_radius),
             ("pickup_radius", pickup_radius),
             ("sense_radius", sense_radius),
         ):
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            if not (_finite(value) and value >= 0):
                 raise ValueError(f"FoodWorld {name} must be a finite number >= 0 m, got {value!r}")
         self._items = pts.copy()
+        self._total = len(pts)
         self._on_ground = np.ones(len(pts), bool)
         self.nest = (float(nest[0]), float(nest[1]))
         self.nest_radius = float(nest_radius)
@@ -135,8 +149,8 @@ class FoodWorld:
 
     @property
     def total(self) -> int:
-        """Items in the world (on the ground, carried or delivered)."""
-        return len(self._items)
+        """Items in the world (on the ground, carried or delivered); a drop is not a new item."""
+        return self._total
 
     @property
     def on_ground(self) -> int:
