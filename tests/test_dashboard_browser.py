@@ -352,6 +352,7 @@ def test_page_shows_the_field_and_the_robots(
     for x, y, amount in [(5.0, 6.0, 1.0), (1.3, 6.9, 0.5), (7.0, 0.6, 0.25)]:
         mission.call(r1.deposit(x, y, amount))
     mission.call(r1.wait_acked(UI_TIMEOUT_S))
+    mission.call(mc.wait_ticks(1))  # acked once durable; the next tick applies them
     field = mission.read(mc.field)
     assert float(field.sum()) == pytest.approx(1.75, abs=1e-5)
     assert field.max() > 0 and not np.allclose(field, field[::-1])  # up/down matters

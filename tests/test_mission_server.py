@@ -212,7 +212,9 @@ def test_robot_deposits_and_reads_its_patch_which_evaporates(tmp_path: Path) -> 
             assert len(set(seqs)) == 2 and set(robot.unacked) == set(seqs)
             await robot.wait_acked()
             assert robot.unacked == {}
-            first = await robot.wait_patch(newer_than=mc.tick - 1)
+            first = await robot.wait_patch(
+                newer_than=mc.tick
+            )  # acked = durable; the next tick applies it
             assert first.values[len(first.values) // 2] > 0.05  # under the robot (bilinear)
             assert 0.5 < sum(first.values) <= 0.75 + 1e-6
             later = await robot.wait_patch(newer_than=first.tick + 4)
@@ -417,9 +419,21 @@ def test_reconnect_resends_unacked_deposits_which_land_once(tmp_path: Path) -> N
 
     async def body() -> None:
         async with MissionControl(cfg) as mc, RobotClient(mc.url, "r1", "t1") as robot:
+            deliver = robot._on_message
+            lost: list[int] = []
+
+            def lose_first_ack(raw: str | bytes) -> None:  # the link eats the first ack
+                msg = decode_server_message(raw)
+                if isinstance(msg, Ack) and not lost:
+                    lost.append(msg.seq)
+                    return
+                deliver(raw)
+
+            robot._on_message = lose_first_ack  # type: ignore[method-assign]
             a = await robot.deposit(2.0, 2.0, 0.5)
-            await wait_until(lambda: mc.stats.get("deposits_logged", 0) == 1)
-            assert a in robot.unacked  # logged, but the tick (and its ack) has not come yet
+            await wait_until(lambda: lost == [a])
+            assert mc.stats.get("deposits_logged", 0) == 1
+            assert a in robot.unacked  # logged and acked, but the ack never arrived
             conn = robot.connection
             assert conn is not None
             conn.transport.abort()  # the link dies before the ack
@@ -442,19 +456,21 @@ def test_a_failing_store_costs_one_connection_not_the_server(tmp_path: Path) -> 
     async def body() -> None:
         async with MissionControl(cfg) as mc, RobotClient(mc.url, "r1", "t1") as robot:
             store = mc.store
-            real = store.log_deposit
-            calls = []
+            real = store.log_batch
+            calls: list[list[Any]] = []
 
-            def flaky(*args: Any, **kw: Any) -> bool:
-                calls.append(args)
-                if len(calls) == 1:
-                    raise sqlite3.OperationalError("disk I/O error")
-                return real(*args, **kw)
+            def flaky(telemetry: Any = (), deposits: Any = ()) -> list[bool]:
+                if deposits:
+                    calls.append(list(deposits))
+                    if len(calls) == 1:
+                        raise sqlite3.OperationalError("disk I/O error")
+                return real(telemetry, deposits)
 
-            store.log_deposit = flaky  # type: ignore[method-assign]
+            store.log_batch = flaky  # type: ignore[method-assign]
             seq = await robot.deposit(1.0, 1.0, 0.5)
             await robot.wait_acked()  # closed with 1011, reconnected, resent, acked
-            assert robot.connections == 2 and len(calls) == 2 and calls[1][1] == seq
+            assert robot.connections == 2 and len(calls) == 2
+            assert [d[1] for d in calls[1]] == [seq]
             assert mc.stats["exceptions"] == 1
             assert [e.kind for e in store.events(kind="exception")] == ["exception"]
             await mc.wait_ticks(1)
@@ -576,6 +592,7 @@ def test_dashboard_page_stream_and_controls(tmp_path: Path) -> None:
             await robot.send_telemetry(3.0, 5.0, 1.0, carrying=True)
             await robot.deposit(3.0, 5.0, 1.0)
             await robot.wait_acked()
+            await mc.wait_ticks(1)  # acked once durable; the next tick applies it
             dash = await websockets.connect(mc.dashboard_ws_url)
 
             async def next_json(pred: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:

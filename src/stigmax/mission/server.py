@@ -18,7 +18,7 @@ The field is the simulator's: a ``(1, grid_size, grid_size)`` float32 grid updat
 JAX functions of :mod:`stigmax.core.field` in the simulator's order — deposit (bilinear), then
 diffuse, then evaporate — compiled once (:func:`_field_tick`, deposits padded to a fixed batch
 of ``deposit_batch`` so the shapes never change). A tick runs ``tick_hz`` times a second:
-it applies the deposits logged since the previous tick, advances the field, acks those deposits,
+it applies the deposits logged since the previous tick, advances the field,
 hands every robot its patch (the ``(2·patch_radius + 1)²`` cells around its last telemetry
 position, the same cells as :func:`stigmax.core.field.sample_patch`) and, every
 ``snapshot_every`` ticks, writes a snapshot. While the operator has *stopped* the mission the
@@ -27,8 +27,11 @@ applied and acked, patches still flow, the tick counter and evaporation/diffusio
 
 Durability
 ----------
-A deposit is acked only after (1) :meth:`MissionStore.log_deposit` returned, i.e. the row is
-committed with ``synchronous=FULL``, and (2) a tick applied it to the field. On start the field
+A deposit is acked as soon as it is durable: a writer task collects the deposits (and telemetry)
+that arrived since its last write and logs them with one :meth:`MissionStore.log_batch`, one
+transaction committed with ``synchronous=FULL`` (a *group commit*: one fsync for the batch, so
+thousands of deposits a second cost a few fsyncs, and the ack waits for the disk, not for the next
+tick). The next tick applies them to the field. On start the field
 is rebuilt with :meth:`MissionStore.recover`: the latest good snapshot plus every deposit logged
 after it, so after ``kill -9`` (or a power cut) and a restart on the same ``data_dir`` no
 acknowledged deposit is missing. Snapshots record the id of the last deposit they include; that
@@ -49,7 +52,7 @@ Nothing a client does can make the server queue without bound:
   (32 KiB), so a client that stops reading costs one patch, that buffer and the kernel's socket
   buffer (``socket_send_buffer`` caps it; the OS default autotunes up to a few MiB).
 * Replies that must not be dropped (welcome, acks, errors) wait in an ordered queue; when it
-  holds ``max_outbox`` replies (counting acks promised to deposits awaiting their tick) the
+  holds ``max_outbox`` replies (counting acks promised to deposits awaiting their commit) the
   server stops *reading* that connection until the client reads, which pushes back through TCP.
   A client that never reads is eventually closed by the ping timeout (20 s + 20 s).
 * Every robot has a token bucket (``rate_hz``, ``rate_burst``) kept across reconnects; messages
@@ -156,7 +159,7 @@ from stigmax.mission.messages import (
     decode_robot_message,
     encode,
 )
-from stigmax.mission.store import MissionStore, StoredDeposit
+from stigmax.mission.store import MissionStore, StoredDeposit, TelemetryRow
 
 __all__ = [
     "DASHBOARD_PATHS",
@@ -515,7 +518,7 @@ class _Peer:
         self.max_outbox = max_outbox
         self.replies: deque[bytes] = deque()
         self.latest: bytes | None = None
-        self.awaiting = 0  # acks promised to logged deposits, queued at their tick
+        self.awaiting = 0  # acks promised to deposits waiting for their group commit
         self.wakeup = asyncio.Event()
         self.room = asyncio.Event()
         self.room.set()
@@ -650,8 +653,8 @@ class _RobotView:
 
 @dataclasses.dataclass
 class _PendingDeposit:
-    session: _RobotSession
-    seq: int
+    """A logged (and acked) deposit waiting for the next tick to apply it."""
+
     x: float
     y: float
     amount: float
@@ -686,8 +689,16 @@ class MissionControl:
         self._tick = 0
         self._running = True
         self._pending: list[_PendingDeposit] = []
-        self._dup_acks: list[tuple[_RobotSession, int]] = []
+        self._deposit_queue: list[tuple[_RobotSession, Deposit]] = []
+        self._telemetry_queue: list[TelemetryRow] = []
+        self._log_wake = asyncio.Event()
+        self._writer: asyncio.Task[None] | None = None
+        self._writer_done = False
         self._log_lock = asyncio.Lock()
+        self._tick_positions: tuple[np.ndarray, np.ndarray] = (
+            np.zeros(0, dtype=object),
+            np.zeros((0, 2)),
+        )
         self._controls: deque[tuple[str, asyncio.Future[None]]] = deque()
         self._sessions: dict[str, _RobotSession] = {}
         self._dashboards: set[_Peer] = set()
@@ -831,6 +842,8 @@ class MissionControl:
             asyncio.create_task(self._tick_loop(), name="mission-tick"),
             asyncio.create_task(self._dashboard_loop(), name="mission-dashboard"),
         ]
+        self._writer_done = False
+        self._writer = asyncio.create_task(self._log_writer(), name="mission-log-writer")
         await self._event(
             "start",
             detail={
@@ -860,6 +873,13 @@ class MissionControl:
             while not closing.done():
                 await self._step(advance=False)
                 await asyncio.wait({closing}, timeout=0.05)
+            # Every connection is gone: log (and ack into the void) what they sent last, so
+            # the final snapshot holds every deposit that reached the server.
+            self._writer_done = True
+            self._log_wake.set()
+            if self._writer is not None:
+                await self._writer
+                self._writer = None
             await self._step(advance=False, force_snapshot=True)
         except Exception:
             log.exception("final step failed")
@@ -986,18 +1006,12 @@ class MissionControl:
         )
         async with self._log_lock:
             batch, self._pending = self._pending, []
-            dups, self._dup_acks = self._dup_acks, []
             last_id = await asyncio.to_thread(lambda: store.last_deposit_id) if snapshot_due else 0
         self._apply(batch, advance)
         if advance:
             self._tick += 1
             self._stats["ticks"] += 1
         self._stats["deposits_applied"] += len(batch)
-        for d in batch:
-            d.session.fulfil(encode(Ack(seq=d.seq)))
-        for session, seq in dups:
-            session.fulfil(encode(Ack(seq=seq)))
-        self._stats["acks"] += len(batch) + len(dups)
         self._publish_patches()
         ev, self._step_event = self._step_event, asyncio.Event()
         ev.set()
@@ -1023,20 +1037,15 @@ class MissionControl:
         self._host = np.asarray(grid)[0]
 
     async def _do_reset(self) -> None:
-        """Zero field; deposits logged so far count as applied (then reset) and are acked."""
+        """Zero field; deposits logged so far count as applied (then reset)."""
         store = self._store
         assert store is not None
         async with self._log_lock:
-            batch, self._pending = self._pending, []
-            dups, self._dup_acks = self._dup_acks, []
+            self._pending = []
             last_id = await asyncio.to_thread(lambda: store.last_deposit_id)
         g = self.config.grid_size
         self._grid = jnp.zeros((1, g, g), jnp.float32)
         self._host = np.zeros((g, g), np.float32)
-        for d in batch:
-            d.session.fulfil(encode(Ack(seq=d.seq)))
-        for session, seq in dups:
-            session.fulfil(encode(Ack(seq=seq)))
         await asyncio.to_thread(store.save_snapshot, self._host[None], self._tick, last_id)
         self._stats["resets"] += 1
 
@@ -1062,17 +1071,22 @@ class MissionControl:
         return [(s, s.pose) for s in self._sessions.values() if s.pose is not None and not s.closed]
 
     def _neighbours_of(self, session: _RobotSession, me: Telemetry) -> tuple[int, float | None]:
-        """One robot's neighbour count and nearest distance (the on-demand patch's)."""
-        d = np.array(
-            [math.hypot(p.x - me.x, p.y - me.y) for s, p in self._located() if s is not session]
-        )
+        """One robot's neighbour count and nearest distance, for an on-demand patch: from the
+        other robots' positions at the last tick (what the tick's patches used), so a burst of
+        requests costs one vectorised distance each, not a pass over every session."""
+        ids, xy = self._tick_positions
+        if not len(ids):
+            return 0, None
+        d = np.hypot(xy[:, 0] - me.x, xy[:, 1] - me.y)
+        d[ids == session.robot_id] = np.inf
         return _neighbour_summary(d, self.config.neighbour_radius)
 
     def _publish_patches(self) -> None:
         located = self._located()
+        xy = np.array([(p.x, p.y) for _, p in located], np.float64).reshape(-1, 2)
+        self._tick_positions = (np.array([s.robot_id for s, _ in located], dtype=object), xy)
         if not located:
             return
-        xy = np.array([(p.x, p.y) for _, p in located])
         dist = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
         np.fill_diagonal(dist, np.inf)  # a robot is not its own neighbour
         radius = self.config.neighbour_radius
@@ -1341,50 +1355,82 @@ class MissionControl:
         if session.want_patch:
             session.want_patch = False
             session.offer(self._patch_bytes(msg, *self._neighbours_of(session, msg)))
-        store = self._store
-        assert store is not None
-        await asyncio.to_thread(
-            store.log_telemetry,
-            session.robot_id,
-            self._tick,
-            seq=msg.seq,
-            t=msg.t,
-            x=msg.x,
-            y=msg.y,
-            heading=msg.heading,
-            carrying=msg.carrying,
-            v=msg.v,
-            omega=msg.omega,
+        self._telemetry_queue.append(
+            (
+                session.robot_id,
+                msg.seq,
+                self._tick,
+                msg.t,
+                msg.x,
+                msg.y,
+                msg.heading,
+                msg.carrying,
+                msg.v,
+                msg.omega,
+            )
         )
+        if len(self._telemetry_queue) >= 256:
+            self._log_wake.set()
 
     async def _on_deposit(self, session: _RobotSession, msg: Deposit) -> None:
-        """Durable first (under the lock the snapshot reads ``last_deposit_id`` under), then
-        queued for the next tick, which acks it."""
+        """Queued for the writer's next group commit, which acks it once it is durable; the
+        connection goes on reading meanwhile (its promised ack counts against ``max_outbox``)."""
+        session.promise()
+        self._deposit_queue.append((session, msg))
+        self._log_wake.set()
+
+    async def _log_writer(self) -> None:
+        """Group commits: whatever arrived while the previous write ran goes in the next one."""
+        while True:
+            try:
+                await asyncio.wait_for(self._log_wake.wait(), 0.25)
+            except TimeoutError:
+                pass
+            self._log_wake.clear()
+            await self._write_log()
+            if self._writer_done and not self._deposit_queue and not self._telemetry_queue:
+                return
+
+    async def _write_log(self) -> None:
+        """One group commit; then acks every deposit in it and queues the new ones for the tick.
+
+        If the store fails, nothing of the batch is durable and nothing is acked: each robot
+        with a deposit in it loses its connection (1011) and resends after reconnecting. The
+        server and the other robots go on.
+        """
+        if not self._deposit_queue and not self._telemetry_queue:
+            return
         store = self._store
         assert store is not None
-        session.promise()
-        try:
-            async with self._log_lock:
-                inserted = await asyncio.to_thread(
-                    store.log_deposit,
-                    session.robot_id,
-                    msg.seq,
-                    self._tick + 1,
-                    msg.x,
-                    msg.y,
-                    msg.amount,
+        async with self._log_lock:  # the snapshot reads last_deposit_id under the same lock
+            deposits, self._deposit_queue = self._deposit_queue, []
+            telemetry, self._telemetry_queue = self._telemetry_queue, []
+            tick = self._tick + 1
+            rows = [(s.robot_id, m.seq, tick, m.x, m.y, m.amount) for s, m in deposits]
+            try:
+                fresh = await asyncio.to_thread(store.log_batch, telemetry, rows)
+            except Exception as e:
+                self._stats["exceptions"] += 1
+                log.exception("the mission store failed; %d deposits not logged", len(rows))
+                for session, _ in deposits:
+                    session.awaiting = max(0, session.awaiting - 1)
+                for session in {id(s): s for s, _ in deposits}.values():
+                    task = asyncio.create_task(session.ws.close(1011, "mission store failed"))
+                    self._background.add(task)
+                    task.add_done_callback(self._background.discard)
+                await self._event(
+                    "exception", detail={"where": "store.log_batch", "error": repr(e)[:300]}
                 )
-                if inserted:
-                    self._pending.append(
-                        _PendingDeposit(session, msg.seq, msg.x, msg.y, msg.amount)
-                    )
+                return
+            for (session, msg), new in zip(deposits, fresh, strict=True):
+                if new:
+                    self._pending.append(_PendingDeposit(msg.x, msg.y, msg.amount))
                     self._stats["deposits_logged"] += 1
                 else:
-                    self._dup_acks.append((session, msg.seq))
                     self._stats["deposits_duplicate"] += 1
-        except BaseException:
-            session.awaiting = max(0, session.awaiting - 1)
-            raise
+                session.fulfil(encode(Ack(seq=msg.seq)))
+            self._stats["acks"] += len(deposits)
+            self._stats["log_commits"] += 1
 
     async def _dashboard_connection(self, ws: ServerConnection) -> None:
         cfg = self.config

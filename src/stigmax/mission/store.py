@@ -57,7 +57,7 @@ import sqlite3
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Collection, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -195,6 +195,16 @@ _TELEMETRY_INSERT_COLS = "robot_id, seq, tick, t, x, y, heading, carrying, v, om
 _EVENT_COLS = "id, tick, kind, robot_id, detail, wall_time"
 
 
+TelemetryRow = tuple[str, int, int, float, float, float, float, bool, float, float]
+"""``(robot_id, seq, tick, t, x, y, heading, carrying, v, omega)``."""
+DepositRow = tuple[str, int, int, float, float, float]
+"""``(robot_id, seq, tick, x, y, amount)``."""
+
+
+def _chunks(rows: list[Any], n: int) -> list[list[Any]]:
+    return [rows[i : i + n] for i in range(0, len(rows), n)]
+
+
 def _require_finite(**values: float) -> None:
     for name, value in values.items():
         if not math.isfinite(value):
@@ -320,21 +330,77 @@ class MissionStore(Closing):
     def log_deposit(
         self, robot_id: str, seq: int, tick: int, x: float, y: float, amount: float
     ) -> bool:
-        """Logs a deposit durably; False if ``(robot_id, seq)`` was logged before (a resend).
+        """Logs one deposit durably; False if ``(robot_id, seq)`` was logged before (a resend).
 
         When this returns, the row is committed with ``synchronous=FULL``: the server may ack.
-        A resend keeps the first copy, whatever the new values.
+        A resend keeps the first copy, whatever the new values. (:meth:`log_batch` for many.)
         """
-        _require_finite(x=x, y=y, amount=amount)
+        return self.log_batch((), [(robot_id, seq, tick, x, y, amount)])[0]
+
+    def log_batch(
+        self,
+        telemetry: Sequence[TelemetryRow] = (),
+        deposits: Sequence[DepositRow] = (),
+    ) -> list[bool]:
+        """Logs telemetry and deposits in one transaction (a group commit); per deposit, whether
+        it was new (False: ``(robot_id, seq)`` was logged before, or earlier in this batch).
+
+        With deposits, the transaction is committed (one fsync for the whole batch) before this
+        returns, so every deposit in it may be acked. Telemetry alone joins the open batch and is
+        committed by the telemetry batching rule, as :meth:`log_telemetry`. One multi-row INSERT
+        per table: few sqlite3 calls, so the writing thread seldom waits for the GIL.
+
+        Args:
+            telemetry: ``(robot_id, seq, tick, t, x, y, heading, carrying, v, omega)`` rows.
+            deposits: ``(robot_id, seq, tick, x, y, amount)`` rows.
+        """
+        for r in deposits:
+            _require_finite(x=r[3], y=r[4], amount=r[5])
+        now = self._wall_clock()
+        seen: set[tuple[str, int]] = set()
+        fresh: list[tuple[Any, ...]] = []
+        first: list[bool] = []
+        for r in deposits:  # a resend inside the batch is a duplicate of the first copy
+            key = (r[0], int(r[1]))
+            first.append(key not in seen)
+            if key not in seen:
+                seen.add(key)
+                fresh.append((r[0], int(r[1]), int(r[2]), float(r[3]), float(r[4]), float(r[5])))
         with self._lock:
-            cur = self.conn.execute(
-                "INSERT OR IGNORE INTO deposits (robot_id, seq, tick, x, y, amount, wall_time) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (robot_id, seq, tick, float(x), float(y), float(amount), self._wall_clock()),
-            )
-            inserted = cur.rowcount == 1
-            self._commit()  # joins pending telemetry, if any; else the INSERT autocommitted
-        return inserted
+            conn = self.conn
+            if not conn.in_transaction:
+                conn.execute("BEGIN")
+                self._batch_started = self._clock()
+            try:
+                for chunk in _chunks(list(telemetry), 1000):
+                    conn.execute(
+                        f"INSERT INTO telemetry ({_TELEMETRY_INSERT_COLS}) VALUES "
+                        + ",".join(["(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"] * len(chunk)),
+                        [v for r in chunk for v in (*r[:7], int(bool(r[7])), r[8], r[9], now)],
+                    )
+                inserted: set[tuple[str, int]] = set()
+                for chunk in _chunks(fresh, 2000):
+                    cur = conn.execute(
+                        "INSERT OR IGNORE INTO deposits (robot_id, seq, tick, x, y, amount, "
+                        "wall_time) VALUES "
+                        + ",".join(["(?, ?, ?, ?, ?, ?, ?)"] * len(chunk))
+                        + " RETURNING robot_id, seq",
+                        [v for r in chunk for v in (*r, now)],
+                    )
+                    inserted.update((rid, int(q)) for rid, q in cur.fetchall())
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                self._pending_telemetry = 0
+                raise
+            self._pending_telemetry += len(telemetry)
+            if (
+                deposits
+                or self._pending_telemetry >= self.telemetry_batch
+                or self._clock() - self._batch_started >= self.telemetry_interval_s
+            ):
+                self._commit()
+        return [ok and (r[0], int(r[1])) in inserted for ok, r in zip(first, deposits, strict=True)]
 
     @property
     def last_deposit_id(self) -> int:
@@ -358,34 +424,7 @@ class MissionStore(Closing):
         omega: float,
     ) -> None:
         """Logs a telemetry sample; committed in batches (a crash may lose the last batch)."""
-        with self._lock:
-            conn = self.conn
-            if not conn.in_transaction:
-                conn.execute("BEGIN")
-                self._batch_started = self._clock()
-            conn.execute(
-                f"INSERT INTO telemetry ({_TELEMETRY_INSERT_COLS}) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    robot_id,
-                    seq,
-                    tick,
-                    t,
-                    x,
-                    y,
-                    heading,
-                    int(bool(carrying)),
-                    v,
-                    omega,
-                    self._wall_clock(),
-                ),
-            )
-            self._pending_telemetry += 1
-            if (
-                self._pending_telemetry >= self.telemetry_batch
-                or self._clock() - self._batch_started >= self.telemetry_interval_s
-            ):
-                self._commit()
+        self.log_batch([(robot_id, seq, tick, t, x, y, heading, carrying, v, omega)])
 
     def log_event(
         self,
