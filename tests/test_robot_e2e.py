@@ -207,3 +207,27 @@ def test_the_robot_stack_imports_without_jax() -> None:
         "assert not heavy, heavy\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_policy_factories_give_every_robot_its_own_memory(tmp_path: Path) -> None:
+    """Each robot (and each run) needs its own policy object: a shared GRU state or random walk
+    would couple robots that must be independent."""
+    from stigmax.robot.cli import load_policy_factory
+
+    onnx = _random_actor_onnx(tmp_path / "net.onnx")
+    factory, base = load_policy_factory(str(onnx))
+    assert base == SimParams()
+    policies = [factory(0), factory(1), factory(0)]
+    assert len({id(p) for p in policies}) == 3
+    obs = np.linspace(0.0, 1.0, len(FEATURES), dtype=np.float32)
+    policies[0].act(obs)
+    assert isinstance(policies[0], OnnxPolicy) and isinstance(policies[2], OnnxPolicy)
+    assert np.abs(policies[0].h).max() > 0 and not np.abs(policies[2].h).any()
+
+    def walk(seed: int, i: int) -> list[int]:
+        rules, _ = load_policy_factory("rules", seed)
+        p = rules(i)
+        return [int(p.act(np.zeros(len(FEATURES), np.float32))[0]) for _ in range(40)]
+
+    assert walk(0, 0) == walk(0, 0)  # reproducible
+    assert walk(0, 0) != walk(1, 0) and walk(0, 0) != walk(0, 1)  # per run and per robot

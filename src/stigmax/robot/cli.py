@@ -80,19 +80,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_policy_factory(spec: str) -> tuple[Callable[[int], RobotPolicy], SimParams]:
-    """``(i -> policy, the policy's unscaled SimParams)`` for ``rules`` or an ONNX file."""
+def load_policy_factory(spec: str, seed: int = 0) -> tuple[Callable[[int], RobotPolicy], SimParams]:
+    """``(i -> a new policy for robot i, the policy's unscaled SimParams)`` for ``rules`` or an
+    ONNX file. ``seed`` varies the rules' random walk between runs (robot ``i`` of run ``seed``
+    gets its own stream)."""
     if spec == "rules":
         base = SimParams()
-        return (lambda i: RulesPolicy(antenna_angle=base.antenna_angle, seed=i)), base
+        return (
+            lambda i: RulesPolicy(antenna_angle=base.antenna_angle, seed=seed * 100_003 + i)
+        ), base
     path = Path(spec)
     if path.suffix != ".onnx" or not path.is_file():
         raise ValueError(f"--policy {spec!r}: allowed are 'rules' or an existing .onnx file")
-    first = OnnxPolicy(path)
-    base = first.sim_params or SimParams()
+    first: list[OnnxPolicy] = [OnnxPolicy(path)]  # read once for its SimParams, handed out once
+    base = first[0].sim_params or SimParams()
 
     def factory(i: int) -> RobotPolicy:
-        return first if i == 0 else OnnxPolicy(path)
+        return first.pop() if first else OnnxPolicy(path)
 
     return factory, base
 
@@ -223,7 +227,7 @@ def main_robot(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     try:
-        factory, base = load_policy_factory(args.policy)
+        factory, base = load_policy_factory(args.policy, args.seed)
         params = robot_params(base, args.arena_size, args.dt)
         if args.print_mission_config:
             print(json.dumps(params.mission_config(), indent=2))

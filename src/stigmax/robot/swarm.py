@@ -203,6 +203,7 @@ class SimulatedRobot:
             self.mission = MissionLink(self.url, self.robot_id, self.token, loop=self._loop)
             self.mission.connect()
             self.mission.check_params(self.params)
+        self.policy.reset()  # a fresh episode, whatever the policy did before
         self.runtime = RobotRuntime(
             self.policy,
             ObservationBuilder(self.params),
