@@ -257,9 +257,14 @@ class MissionThread:
 # ----------------------------------------------------------------------------- fixtures
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Browser]:
-    """Headless Debian chromium (one per pytest worker); fails with the fix when missing."""
+    """Headless Debian chromium; fails with the fix when missing.
+
+    Module scope, not session: Playwright's sync API keeps an event loop running on the main
+    thread while it is open, and every ``asyncio.run`` in the same process (the other mission
+    tests on this pytest worker) would fail with "cannot be called from a running event loop".
+    """
     if os.environ.get(SKIP_ENV) == "1":
         pytest.skip(f"{SKIP_ENV}=1: the dashboard browser tests are skipped")
     how = f"run `make test`, which installs it (or set {SKIP_ENV}=1 to skip these tests)"
