@@ -162,7 +162,10 @@ def test_acknowledged_deposits_survive_sigkill(db: Path) -> None:
                 pytest.fail(f"child stopped early: {proc.stderr.read() if proc.stderr else ''}")
             acked.append(int(line))
         os.kill(proc.pid, signal.SIGKILL)  # mid-stream: it is writing as fast as it can
-        rest, _ = proc.communicate()
+        # Read the rest through the same file object: readline() may already hold more lines in
+        # its buffer, which communicate() (reading the raw pipe) would silently skip.
+        rest = proc.stdout.read()
+        proc.wait()
     finally:
         watchdog.cancel()
     assert proc.returncode == -signal.SIGKILL
