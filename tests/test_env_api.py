@@ -38,7 +38,17 @@ EXTRA = {
         "num_circle_obstacles": 2,
         "max_rect_obstacles": 1,
         "num_rect_obstacles": 1,
-    }
+    },
+    # Random actions crash or scatter drones within a few dozen steps; these tests need episodes
+    # that end only by the time limit or agent loss.
+    "flocking-v0": {
+        "end_on_collision": False,
+        "end_on_disintegration": False,
+        "max_circle_obstacles": 2,
+        "num_circle_obstacles": 2,
+        "max_rect_obstacles": 1,
+        "num_rect_obstacles": 1,
+    },
 }
 B = 3  # batch size for vmap / step_batch
 T_MAX = 320  # longest rollout

@@ -30,7 +30,7 @@ _REGISTRY: dict[str, EnvSpec] = {}
 
 # Modules that register scenarios when imported; ``make`` imports them lazily so ``import stigmax``
 # stays light and free of side effects beyond filling this table.
-_SCENARIO_MODULES = ("stigmax.scenarios.foraging",)
+_SCENARIO_MODULES = ("stigmax.scenarios.foraging", "stigmax.scenarios.flocking")
 
 
 def register(env_id: str, entry_point: Callable[..., MultiAgentEnv], description: str = "") -> None:
