@@ -1,4 +1,5 @@
-"""Network blocks: init, the GRU reset convention, scanned vs stepped, MultiDiscrete heads, masking."""
+"""Network blocks: init, the GRU reset convention, scanned vs stepped, MultiDiscrete heads, masking,
+the diagonal Gaussian head of continuous actors."""
 
 from __future__ import annotations
 
@@ -8,10 +9,15 @@ import numpy as np
 import pytest
 
 from stigmax.nets import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
     MLP,
+    Actor,
     CategoricalHead,
+    DiagGaussian,
     FeedForwardActor,
     FeedForwardCritic,
+    GaussianHead,
     MultiCategorical,
     RecurrentActor,
     RecurrentCritic,
@@ -204,3 +210,90 @@ def test_recurrent_actor_under_jit_and_vmap_over_parameter_sets():
         member = jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], population)
         np.testing.assert_allclose(batched[i], log_probs(member, obs), atol=1e-5)
     assert not np.allclose(batched[0], batched[1])
+
+
+# ------------------------------------------------------------------------------------------ Gaussian
+def test_gaussian_log_prob_and_entropy_against_scipy():
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=(B, 3)).astype(np.float32)
+    log_std = np.array([-1.0, 0.0, 0.7], np.float32)
+    dist = DiagGaussian(mean=jnp.asarray(mean), log_std=jnp.asarray(log_std))
+    actions = rng.normal(size=(B, 3)).astype(np.float32) * 2.0
+    std = np.exp(log_std)
+    ref_lp = norm.logpdf(actions, loc=mean, scale=std).sum(-1)  # summed over action dimensions
+    ref_ent = np.broadcast_to(norm.entropy(scale=std).sum(), (B,))
+    np.testing.assert_allclose(dist.log_prob(jnp.asarray(actions)), ref_lp, rtol=1e-5)
+    np.testing.assert_allclose(dist.entropy(), ref_ent, rtol=1e-5)
+    assert dist.log_prob(jnp.asarray(actions)).shape == dist.entropy().shape == (B,)
+    # The log-prob depends on the action (a trainer's ratio would be 1 otherwise) ...
+    assert not np.allclose(dist.log_prob(jnp.asarray(actions)), dist.log_prob(dist.mode()))
+    # ... and is largest at the mean: greedy evaluation acts with it.
+    np.testing.assert_array_equal(dist.mode(), mean)
+    assert np.all(dist.log_prob(dist.mode()) > dist.log_prob(jnp.asarray(actions)))
+
+
+def test_gaussian_sample_statistics():
+    mean = jnp.array([0.5, -2.0], jnp.float32)
+    log_std = jnp.log(jnp.array([0.3, 1.5], jnp.float32))
+    dist = DiagGaussian(mean=jnp.broadcast_to(mean, (20000, 2)), log_std=log_std)
+    samples = np.asarray(dist.sample(jax.random.PRNGKey(14)))
+    assert samples.shape == (20000, 2) and samples.dtype == np.float32
+    # Standard errors: 0.3/141 and 1.5/141 for the means, about std/200 for the stds.
+    np.testing.assert_allclose(samples.mean(0), [0.5, -2.0], atol=0.03)
+    np.testing.assert_allclose(samples.std(0), [0.3, 1.5], rtol=0.03)
+    assert np.abs(np.corrcoef(samples.T)[0, 1]) < 0.03  # independent dimensions
+    # Unbounded: a wide Gaussian samples beyond [-1, 1]; the env boundary clips, not the head.
+    assert np.any(np.abs(samples[:, 1]) > 1.0)
+
+
+def test_gaussian_head_init_clip_and_mask():
+    head = GaussianHead(2, log_std_init=-0.5)
+    x = jax.random.normal(jax.random.PRNGKey(15), (B, H)) * 3.0
+    params = head.init(jax.random.PRNGKey(16), x)
+    p = params["params"]
+    np.testing.assert_array_equal(p["log_std"], [-0.5, -0.5])
+    kernel = np.asarray(p["Dense_0"]["kernel"])  # (8, 2): orthogonal columns at the policy gain
+    np.testing.assert_allclose(kernel.T @ kernel, 1e-4 * np.eye(2), atol=1e-9)
+    dist = head.apply(params, x)
+    assert dist.mean.shape == (B, 2) and np.all(np.abs(np.asarray(dist.mean)) < 0.5)
+    # The learned log-std is clipped where it is used, not in the parameter.
+    for raw, used in ((10.0, LOG_STD_MAX), (-50.0, LOG_STD_MIN)):
+        wild = {"params": {**p, "log_std": jnp.full((2,), raw)}}
+        np.testing.assert_allclose(head.apply(wild, x).log_std, [used, used])
+    with pytest.raises(ValueError, match="takes no action_mask"):
+        head.apply(params, x, jnp.ones((B, 2), bool))
+
+
+def test_continuous_actor_shapes_step_and_gradients():
+    obs = jax.random.normal(jax.random.PRNGKey(17), (T, B, F))
+    resets = jnp.zeros((T, B), bool).at[2].set(True)
+    for recurrent in (True, False):
+        actor = Actor(continuous_dim=2, hidden=H, recurrent=recurrent, log_std_init=-1.0)
+        assert actor.continuous and not Actor(NVEC).continuous
+        carry = actor.initialize_carry(B)
+        params = jax.jit(actor.init)(jax.random.PRNGKey(18), carry, obs, resets)
+        assert set(params["params"]["head"]) == {"Dense_0", "log_std"}
+        _, dist = jax.jit(actor.apply)(params, carry, obs, resets)
+        assert isinstance(dist, DiagGaussian) and dist.mean.shape == (T, B, 2)
+        np.testing.assert_allclose(dist.entropy(), 2 * (0.5 + 0.5 * np.log(2 * np.pi) - 1.0))
+        step = jax.jit(lambda p, c, x, r, actor=actor: actor.apply(p, c, x, r, method="step"))
+        c = carry
+        for t in range(T):
+            c, d = step(params, c, obs[t], resets[t])
+            np.testing.assert_allclose(d.mean, dist.mean[t], atol=1e-5)
+        if recurrent:
+            continue  # gradients through the head do not depend on the trunk; skip the GRU's compile
+        actions = jnp.ones((T, B, 2))
+
+        def lp(params, actions=actions, actor=actor, carry=carry):
+            return actor.apply(params, carry, obs, resets)[1].log_prob(actions).sum()
+
+        grads = jax.jit(jax.grad(lp))(params)["params"]["head"]
+        assert np.all(np.asarray(grads["log_std"]) != 0.0)
+        assert np.any(np.asarray(grads["Dense_0"]["kernel"]) != 0.0)
+    with pytest.raises(ValueError, match="not both"):
+        Actor(NVEC, continuous_dim=2).init(jax.random.PRNGKey(0), jnp.zeros((B, 64)), obs, resets)
+    with pytest.raises(ValueError, match="needs num_actions"):
+        Actor().init(jax.random.PRNGKey(0), jnp.zeros((B, 64)), obs, resets)

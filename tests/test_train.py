@@ -1,5 +1,5 @@
 """The MAPPO trainer and its runner: done conventions, chunked replay, masking, learning, curriculum,
-exact resume, config errors, the NaN guard and load_policy."""
+exact resume, config errors, the NaN guard and load_policy; continuous (Box) actions end to end."""
 
 from __future__ import annotations
 
@@ -20,7 +20,9 @@ from stigmax.algos import curriculum as cur
 from stigmax.algos.mappo import MAPPO, make_config, make_train
 from stigmax.algos.ppo_core import chunk_sequences, chunk_start_carries
 from stigmax.core.registry import _REGISTRY, register
-from toy_envs import CueEnv
+from stigmax.core.spaces import Box
+from stigmax.policies.base import Policy
+from toy_envs import CueEnv, ReachEnv
 
 TINY = dict(
     num_envs=4,
@@ -409,3 +411,193 @@ def test_train_config_presets_validate():
         setup = build(load_config(path))
         assert yaml.safe_load(yaml.safe_dump(setup.config)) == setup.config
     assert build(load_config(root / "foraging_ippo.yaml")).trainer.config.critic == "local"
+
+
+# ------------------------------------------------------------------------------------------ continuous
+class _ClipSpyReachEnv(ReachEnv):
+    """ReachEnv that reports the largest |action| it was handed, to see what the trainer sends."""
+
+    def step_env(self, key, state, actions, params):
+        out = super().step_env(key, state, actions, params)
+        out[5]["metrics"]["max_abs_action"] = jnp.max(jnp.abs(actions))
+        return out
+
+
+@pytest.fixture(scope="module")
+def reach_rollout():
+    """One rollout of a recurrent MAPPO with a Gaussian head on 2-D actions in [-1, 1]."""
+    env = _ClipSpyReachEnv(num_agents=2, max_steps=5)
+    trainer = MAPPO(env, make_config({**TINY, "log_std_init": 0.0}))  # std 1: many samples past ±1
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+
+    def roll(ts):
+        return trainer._rollout(ts, ts.key, trainer.stage_params(ts.curriculum.stage))
+
+    _runner, traj, _last_value, episodes = jax.jit(roll)(ts)
+    return trainer, ts, traj, episodes
+
+
+def test_continuous_rollout_shapes_dtypes_and_clipping(reach_rollout):
+    trainer, ts, traj, episodes = reach_rollout
+    t, b = trainer.config.rollout_len, trainer.batch
+    assert trainer.continuous and trainer.actor.continuous_dim == 2
+    assert traj.action.shape == (t, b, 2) and traj.action.dtype == jnp.float32
+    assert traj.log_prob.shape == (t, b) and traj.log_prob.dtype == jnp.float32
+    assert traj.actor_h.shape == (t, b, 16) and traj.obs.shape == (t, b, 3)
+    np.testing.assert_array_equal(ts.actor_params["params"]["head"]["log_std"], [0.0, 0.0])
+    # The stored actions are the unclipped samples; the env only ever saw them clipped to [-1, 1].
+    actions = np.asarray(traj.action)
+    assert np.mean(np.abs(actions) > 1.0) > 0.1
+    seen = np.asarray(episodes["records"])[..., trainer.metric_names.index("max_abs_action")]
+    assert seen.max() <= 1.0 and seen.max() > 0.99
+    # Replaying the chunks reproduces the stored log-probs of the unclipped samples exactly; the
+    # clipped actions would give other values (a biased ratio), wherever a sample was clipped.
+    data = {"obs": traj.obs, "reset": traj.reset, "action": traj.action, "lp": traj.log_prob}
+    chunks = chunk_sequences(data, trainer.config.chunk_len)
+    h0 = chunk_start_carries(traj.actor_h, trainer.config.chunk_len)
+    _, dist = trainer.actor.apply(ts.actor_params, h0, chunks["obs"], chunks["reset"])
+    np.testing.assert_allclose(dist.log_prob(chunks["action"]), chunks["lp"], rtol=1e-5, atol=1e-5)
+    clipped = jnp.clip(chunks["action"], -1.0, 1.0)
+    was_clipped = np.any(np.abs(np.asarray(chunks["action"])) > 1.0, axis=-1)
+    lp_clipped = np.asarray(dist.log_prob(clipped))
+    assert np.all(np.abs(lp_clipped - np.asarray(chunks["lp"]))[was_clipped] > 1e-4)
+
+
+def test_continuous_update_metrics_are_finite(reach_rollout):
+    trainer, ts, _, _ = reach_rollout
+    new_ts, metrics = jax.jit(trainer.update)(ts)
+    assert int(new_ts.update) == 1
+    for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "action_std"):
+        assert np.isfinite(float(metrics[name])), name
+    # Entropy of a 2-D Gaussian with std 1 (before this update's step): 2 · ½ log(2πe).
+    np.testing.assert_allclose(float(metrics["entropy"]), np.log(2 * np.pi * np.e), rtol=0.02)
+    assert float(metrics["action_std"]) != 1.0  # the update moved the log-std
+
+
+class _StationaryReachEnv(ReachEnv):
+    """ReachEnv observing only the offset to its target: a stationary task for the learning test.
+
+    ReachEnv's time feature reads 1.0 only in an episode's final observation, which the critic never
+    trains on but bootstraps from at the time limit; over long runs that extrapolated value misleads
+    the last steps' advantages (PPO then slowly unlearns, ~100+ updates in). Without it, bootstrapping
+    at the time limit is exact and the test measures the Gaussian policy alone.
+    """
+
+    def _obs(self, state, params):
+        return state.target - state.pos
+
+    def observation_space(self, params=None):
+        return Box(-2.0, 2.0, (2,))
+
+
+class _GreedyReacher(Policy):
+    """The optimal policy: per axis, the largest step towards the target that does not overshoot."""
+
+    name = "greedy-reacher"
+
+    def act(self, key, obs, carry):
+        return jnp.clip(obs / self.env.default_params.step_size, -1.0, 1.0), carry
+
+
+REACH_LEARN = dict(
+    num_envs=16,
+    rollout_len=16,
+    chunk_len=16,
+    epochs=4,
+    hidden=32,
+    layer_norm=False,
+    recurrent=False,
+    actor_lr=3e-3,
+    critic_lr=3e-3,
+    ent_coef=0.0,
+    total_env_steps=16 * 16 * 100,
+)
+
+
+def test_mappo_learns_continuous_reaching():
+    """Steering to a target with 2-D actions in [-1, 1]: from the random policy's return to within a
+    few percent of the optimum's, in 100 small updates.
+
+    Fails if the Gaussian's log-prob ignored the action (no gradient for the mean: the return stays
+    near the random one) or the advantage sign were flipped (agents learn to run away).
+    """
+    from stigmax.policies.base import RandomPolicy
+    from stigmax.policies.learned import LearnedPolicy
+    from stigmax.rollout import evaluate
+
+    env = _StationaryReachEnv(num_agents=4, max_steps=16)
+    train = make_train(REACH_LEARN, env)
+    ts, metrics = jax.jit(train)(jax.random.PRNGKey(0))
+
+    def score(policy):  # the same 64 episodes for every policy: a paired comparison
+        return float(np.mean(evaluate(env, policy, jax.random.PRNGKey(5), 64)["return"]))
+
+    best, random = score(_GreedyReacher(env)), score(RandomPolicy(env))
+    greedy = score(LearnedPolicy(env, train.trainer.actor, ts.actor_params))  # the clipped mean
+    returns = np.asarray(metrics["episode/return"])  # sampled actions, per episode, all 4 agents
+    early, late = float(np.mean(returns[:3])), float(np.mean(returns[-10:]))
+    gap = best - random  # about 58
+    print(
+        f"random {random:.2f} optimum {best:.2f} early {early:.2f} late {late:.2f} "
+        f"greedy {greedy:.2f}"
+    )
+    assert early < random + 0.3 * gap, early
+    assert late > best - 0.15 * gap, late  # still exploring
+    assert greedy > best - 0.05 * gap, greedy
+    std = np.asarray(metrics["action_std"])
+    assert std[-1] < 0.4 < 0.6 < std[0], std[[0, -1]]  # from exp(-0.5) = 0.61: exploring less
+
+
+def test_log_std_init_is_validated():
+    assert make_config().log_std_init == -0.5
+    with pytest.raises(ValueError, match=r"'log_std_init' = 3\.0 is out of range"):
+        make_config({"log_std_init": 3.0})
+
+
+@pytest.fixture(scope="module")
+def reach_registered():
+    if "reachtest-v0" not in _REGISTRY:
+        register("reachtest-v0", ReachEnv, "continuous trainer test task")
+    yield "reachtest-v0"
+
+
+def test_continuous_run_trains_loads_greedily_and_refuses_export(reach_registered, tmp_path):
+    import stigmax
+    from stigmax import export as X
+    from stigmax.rollout import evaluate
+    from stigmax.runlog import MetricsLog
+    from stigmax.train import load_run, train
+
+    config = _runner_config()
+    config["env"] = reach_registered
+    config["env_config"] = {"num_agents": 2, "max_steps": 4}
+    run = train(config, {"algo.log_std_init": -1.0}, out=tmp_path / "run", max_updates=2)
+    setup, ts = load_run(run)
+    assert setup.config["algo"]["log_std_init"] == -1.0
+    records = MetricsLog.read(run / "metrics.jsonl")
+    assert "action_std" in records[-1] and "eval/return" in records[-1]
+
+    policy = stigmax.load_policy(run)
+    env = policy.env
+    obs, _ = env.reset(jax.random.PRNGKey(0))
+    carry = policy.init_carry(env.num_agents)
+    actions, carry = policy.act(jax.random.PRNGKey(1), obs, carry)
+    assert actions.shape == (2, 2) and actions.dtype == jnp.float32 and carry.shape == (2, 16)
+    # Greedy acting is the Gaussian's mean, clipped to the Box.
+    no_reset = jnp.zeros((2,), bool)
+    _, dist = setup.trainer.actor.apply(
+        ts.actor_params, policy.init_carry(2), obs, no_reset, method="step"
+    )
+    np.testing.assert_allclose(actions, np.clip(np.asarray(dist.mean), -1.0, 1.0), atol=1e-6)
+    sampled, _ = stigmax.load_policy(run, deterministic=False).act(
+        jax.random.PRNGKey(2), obs, policy.init_carry(2)
+    )
+    assert not np.allclose(sampled, actions) and np.all(np.abs(np.asarray(sampled)) <= 1.0)
+    assert evaluate(env, policy, jax.random.PRNGKey(3), 2)["return"].shape == (2,)
+
+    # ONNX export handles categorical actors only: a clear refusal, nothing written.
+    out = tmp_path / "policy.onnx"
+    with pytest.raises(X.ExportError, match="continuous-action policies are not exportable yet"):
+        X.export_onnx(run, out)
+    assert X.main_export([str(run), "--onnx", str(out)]) == 1
+    assert not out.exists()

@@ -88,3 +88,104 @@ class CueEnv(MultiAgentEnv):
 
     def action_space(self, params=None):
         return Discrete(2)
+
+
+# ------------------------------------------------------------------------------------------ reach
+# A trivial continuous-control task for off-policy trainer tests: each agent steers to its own target.
+#
+# Each agent sits at a point of ``[-1, 1]^2`` with its own target there; it observes the offset to the
+# target and the episode's elapsed fraction (``time / max_steps``, 1.0 in the observation that ends an
+# episode, 0.0 after a reset: the way tests tell a final observation from the next episode's first), and
+# its 2-D action in ``[-1, 1]^2`` moves it by ``step_size * action`` (clipped to the square). The reward is
+# minus the distance to the target after the move. The optimal policy is greedy per axis,
+# ``clip(offset / step_size, -1, 1)``; a random one keeps its distance.
+#
+# ``reach_radius > 0`` ends an agent's episode (terminated, and the agent leaves: alive becomes False)
+# once it is that close to its target, so tests see terminations next to truncations; ``dead_agents``
+# marks the first agents dead from the start.
+
+
+@dataclass(frozen=True)
+class ReachConfig:
+    num_agents: int = param(2, lo=1, hi=64, doc="Agents.")
+
+
+@struct.dataclass
+class ReachParams:
+    max_steps: int = param(20, lo=1, hi=1000, doc="Episode length (time limit).")
+    step_size: float = param(0.2, lo=0.0, hi=2.0, doc="Distance moved by a unit action per axis.")
+    reach_radius: float = param(
+        0.0, lo=0.0, hi=4.0, doc="Terminate within this distance; 0 = never."
+    )
+    dead_agents: int = param(0, lo=0, hi=64, doc="Agents dead from the start.")
+
+
+@struct.dataclass
+class ReachState(EnvState):
+    pos: jax.Array  # (N, 2)
+    target: jax.Array  # (N, 2)
+    distance: jax.Array  # () float32 mean distance of the live-at-start agents after the last step
+
+
+class ReachEnv(MultiAgentEnv):
+    env_id = "reachtest-v0"
+
+    def __init__(self, **overrides: Any):
+        self._configure(ReachConfig, ReachParams, overrides)
+
+    @property
+    def num_agents(self) -> int:
+        return self.config.num_agents
+
+    def _obs(self, state: ReachState, params: ReachParams) -> jax.Array:
+        frac = jnp.broadcast_to(state.time / params.max_steps, (self.num_agents, 1))
+        return jnp.concatenate([state.target - state.pos, frac.astype(jnp.float32)], axis=1)
+
+    def _mean_distance(self, pos, target, params) -> jax.Array:
+        counted = jnp.arange(self.num_agents) >= params.dead_agents
+        dist = jnp.linalg.norm(target - pos, axis=1)
+        return jnp.sum(jnp.where(counted, dist, 0.0)) / jnp.maximum(jnp.sum(counted), 1)
+
+    def reset_env(self, key, params):
+        n = self.num_agents
+        k_pos, k_target = jax.random.split(key)
+        pos = jax.random.uniform(k_pos, (n, 2), jnp.float32, -1.0, 1.0)
+        target = jax.random.uniform(k_target, (n, 2), jnp.float32, -1.0, 1.0)
+        state = ReachState(
+            time=jnp.int32(0),
+            alive=jnp.arange(n) >= params.dead_agents,
+            pos=pos,
+            target=target,
+            distance=self._mean_distance(pos, target, params),
+        )
+        return self._obs(state, params), state
+
+    def step_env(self, key, state, actions, params):
+        n = self.num_agents
+        move = params.step_size * jnp.clip(actions, -1.0, 1.0)
+        pos = jnp.where(state.alive[:, None], jnp.clip(state.pos + move, -1.0, 1.0), state.pos)
+        dist = jnp.linalg.norm(state.target - pos, axis=1)
+        reached = (params.reach_radius > 0) & (dist < params.reach_radius) & state.alive
+        time = state.time + 1
+        new = state.replace(
+            time=time,
+            alive=state.alive & ~reached,
+            pos=pos,
+            distance=self._mean_distance(pos, state.target, params),
+        )
+        trunc = jnp.broadcast_to(time >= params.max_steps, (n,))
+        info = {"metrics": {"final_distance": new.distance}}
+        return self._obs(new, params), new, -dist, reached, trunc, info
+
+    def global_state(self, state, params=None):
+        params = self._params(params)
+        obs = self._obs(state, params)
+        alive = state.alive[:, None].astype(jnp.float32)
+        mean_offset = jnp.sum(obs[:, :2] * alive, axis=0) / jnp.maximum(jnp.sum(alive), 1.0)
+        return jnp.concatenate([obs, jnp.broadcast_to(mean_offset, (self.num_agents, 2))], axis=1)
+
+    def observation_space(self, params=None):
+        return Box(-2.0, 2.0, (3,))
+
+    def action_space(self, params=None):
+        return Box(-1.0, 1.0, (2,))

@@ -145,7 +145,19 @@ class ActorSpec:
 
 
 def actor_spec(actor: Any, obs_dim: int) -> ActorSpec:
-    """The :class:`ActorSpec` of a flax :class:`stigmax.nets.Actor` for observations of ``obs_dim``."""
+    """The :class:`ActorSpec` of a flax :class:`stigmax.nets.Actor` for observations of ``obs_dim``.
+
+    Raises:
+        ExportError: for a continuous-action (Gaussian-head) actor. The graph, its ``logits`` output,
+            the greedy-action check and the robot runtime all assume categorical sub-actions; a Box
+            policy is refused here, before anything is built or written, rather than failing later.
+    """
+    if getattr(actor, "continuous_dim", None) is not None:
+        raise ExportError(
+            "continuous-action policies are not exportable yet: this run's actor has a Gaussian "
+            f"head over {actor.continuous_dim} action dimensions; ONNX export supports "
+            "(Multi)Discrete actors only"
+        )
     return ActorSpec(
         obs_dim=int(obs_dim),
         hidden=int(actor.hidden),

@@ -1,5 +1,11 @@
 """Training algorithms: ``ppo_core`` holds the pieces every PPO-family trainer shares, ``mappo`` the
-recurrent MAPPO/IPPO trainer, ``curriculum`` its stages and phases."""
+recurrent MAPPO/IPPO trainer, ``curriculum`` its stages and phases, ``sac`` multi-agent Soft
+Actor-Critic for continuous actions.
+
+The SAC names are imported on first use (``from stigmax.algos import SAC``), so importing ``ppo_core``
+through this package does not pull in the networks and the trainer."""
+
+from typing import Any
 
 from stigmax.algos.ppo_core import (
     LossInfo,
@@ -17,9 +23,26 @@ from stigmax.algos.ppo_core import (
     unchunk_sequences,
 )
 
+_SAC_NAMES = (
+    "SAC",
+    "ReplayBuffer",
+    "SACConfig",
+    "SquashedGaussianActor",
+    "TanhNormal",
+    "TwinQ",
+    "polyak",
+    "sac_policy",
+)
+
 __all__ = [
+    "SAC",
     "LossInfo",
+    "ReplayBuffer",
     "RunningMoments",
+    "SACConfig",
+    "SquashedGaussianActor",
+    "TanhNormal",
+    "TwinQ",
     "ValueNormalizer",
     "chunk_sequences",
     "chunk_start_carries",
@@ -29,6 +52,17 @@ __all__ = [
     "masked_mean",
     "next_values_from",
     "normalize_advantages",
+    "polyak",
     "ppo_losses",
+    "sac_policy",
     "unchunk_sequences",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """The SAC names, from :mod:`stigmax.algos.sac`, on first use."""
+    if name in _SAC_NAMES:
+        from stigmax.algos import sac
+
+        return getattr(sac, name)
+    raise AttributeError(f"module 'stigmax.algos' has no attribute {name!r}")

@@ -326,3 +326,26 @@ def advance(state: CurriculumState, promote: Array) -> CurriculumState:
         ),
         state,
     )
+
+
+def step_curriculum(
+    state: CurriculumState, tables: CurriculumTables, records: Array, done: Array, steps: int
+) -> tuple[CurriculumState, Array]:
+    """One trainer update's bookkeeping: the finished episodes enter the window, the stage's step
+    count grows by ``steps``, and the stage is promoted when due. Returns ``(state, promote)``;
+    the trainer restarts its envs under the new stage's params where ``promote``."""
+    state = record_episodes(state, records, done)
+    state = state.replace(stage_steps=state.stage_steps + steps)
+    promote = should_promote(state, tables)
+    state = mark_complete(state, tables)
+    return advance(state, promote), promote
+
+
+def episode_means(names: Sequence[str], records: Array, done: Array) -> dict[str, Array]:
+    """``episode/NAME``: the mean of each metric over the episodes that finished (NaN if none)."""
+    n_done = jnp.sum(done)
+    sums = jnp.sum(jnp.where(done[:, None], records, 0.0), axis=0)
+    return {
+        f"episode/{name}": jnp.where(n_done > 0, sums[i] / jnp.maximum(n_done, 1), jnp.nan)
+        for i, name in enumerate(names)
+    }

@@ -23,6 +23,21 @@ chunks that start from the hidden state stored during the rollout (:func:`ppo_co
 # * Losses and advantage statistics count an entry only if the agent was alive *before* the step
 #   (``alive_of(state)``): dead agents and inactive slots change nothing.
 
+Action spaces. A Discrete or MultiDiscrete space gets a categorical head (actions stored ``(B, K)``
+int32); a Box space gets a diagonal Gaussian head (:class:`stigmax.nets.GaussianHead`, ``D = prod(shape)``
+dimensions, a learned state-independent log-std starting at ``log_std_init``; actions stored ``(B, D)``
+float32). The greedy policy acts with the Gaussian's mean, clipped to the bounds.
+
+# Important: Box actions are clipped on the way to the env only.
+# The rollout samples an unbounded ``a ~ N(mean, std)``, hands the env ``clip(a, low, high)`` and stores
+# ``a`` itself with ``log π(a)``; the loss evaluates ``log π_new(a)`` of that same unclipped sample. The
+# ratio ``π_new(a) / π_old(a)`` is then an exact density ratio of the distribution that was sampled.
+# Storing the clipped action instead would evaluate the Gaussian at a point it did not sample (for
+# every sample beyond a bound, the bound itself, where the density is unrelated to the probability mass
+# that was clipped onto it): a biased ratio that, e.g., keeps pushing the mean past a bound. The clip is
+# part of the env's dynamics as far as PPO is concerned. (tanh squashing with its change-of-variables
+# correction is the other consistent choice; it is not needed here.)
+
 Returns and metrics are per episode: ``return`` is the sum of rewards over agents and steps, the scale
 :func:`stigmax.rollout.make_evaluate` reports; the critic learns per-agent returns.
 
@@ -62,8 +77,9 @@ from stigmax.algos.ppo_core import (
 )
 from stigmax.core import params as P
 from stigmax.core.env import MultiAgentEnv
-from stigmax.core.spaces import Discrete, MultiDiscrete
-from stigmax.nets import Actor, Critic
+from stigmax.core.spaces import Box, Discrete, MultiDiscrete
+from stigmax.nets import LOG_STD_INIT, LOG_STD_MAX, LOG_STD_MIN, Actor, Critic, DiagGaussian
+from stigmax.policies.learned import env_actions
 
 Array = jax.Array
 PyTree = Any
@@ -97,7 +113,13 @@ class MAPPOConfig:
     clip_eps: float = P.param(0.2, lo=0.0, hi=1.0, doc="PPO ratio clip.")
     value_clip: float = P.param(0.2, lo=0.0, hi=1e6, doc="Value clip around the old value.")
     huber_delta: float = P.param(10.0, lo=0.0, hi=1e6, doc="Huber delta of the value loss.")
-    ent_coef: float = P.param(0.01, lo=0.0, hi=10.0, doc="Entropy bonus coefficient.")
+    ent_coef: float = P.param(
+        0.01,
+        lo=0.0,
+        hi=10.0,
+        doc="Entropy bonus coefficient. For Box actions the (differential) entropy is "
+        "sum(log_std) + const, so the bonus pushes every log-std up by the same force; 0 is common.",
+    )
     vf_coef: float = P.param(1.0, lo=0.0, hi=100.0, doc="Value loss coefficient.")
     value_norm: bool = P.param(True, doc="Running value normalisation (debiased EMA).")
     value_norm_decay: float = P.param(0.99999, lo=0.0, hi=1.0, doc="Value-norm EMA decay.")
@@ -112,6 +134,13 @@ class MAPPOConfig:
     )
     critic: str = P.param(
         "centralized", choices=("centralized", "local"), doc="centralized = MAPPO, local = IPPO."
+    )
+    log_std_init: float = P.param(
+        LOG_STD_INIT,
+        lo=LOG_STD_MIN,
+        hi=LOG_STD_MAX,
+        doc="Box actions only: initial log-std of the Gaussian policy (-0.5: std 0.61); the "
+        "learned log-std is clipped to the same range.",
     )
     shard: bool = P.param(True, doc="Split environments across all local devices.")
 
@@ -163,7 +192,7 @@ class Transition:
 
     obs: Array  # (B, F)
     critic_in: Array  # (B, G)
-    action: Array  # (B, K)
+    action: Array  # (B, K) int32, or (B, D) float32: the unclipped Gaussian sample (see the top)
     log_prob: Array  # (B,)
     value: Array  # (B,) critic output (normalised scale when value_norm)
     reward: Array  # (B,)
@@ -192,10 +221,15 @@ UPDATE_METRICS = (
     "stage",
     "promoted",
 )
+"""The metrics of every update (plus ``episode/<metric>`` means, and ``action_std`` for Box actions)."""
 
 
 def action_nvec(env: MultiAgentEnv) -> tuple[int, ...]:
-    """The choices per sub-action of a (Multi)Discrete action space."""
+    """The choices per sub-action of a (Multi)Discrete action space.
+
+    Raises:
+        ValueError: for any other space (a Box is handled by :func:`action_dim`).
+    """
     space = env.action_space()
     if isinstance(space, MultiDiscrete):
         return tuple(int(n) for n in np.asarray(space.nvec).reshape(-1))
@@ -206,8 +240,29 @@ def action_nvec(env: MultiAgentEnv) -> tuple[int, ...]:
     )
 
 
+def action_dim(env: MultiAgentEnv) -> int | None:
+    """``prod(shape)`` of a Box action space (the Gaussian head's dimensions); None otherwise."""
+    space = env.action_space()
+    if isinstance(space, Box):
+        return int(np.prod(space.shape, dtype=np.int64))
+    return None
+
+
+def _check_action_space(env: MultiAgentEnv) -> None:
+    space = env.action_space()
+    if not isinstance(space, Box | Discrete | MultiDiscrete):
+        raise ValueError(
+            f"MAPPO needs a Discrete, MultiDiscrete or Box action space; {env.env_id} has {space!r}"
+        )
+
+
 def default_networks(env: MultiAgentEnv, config: MAPPOConfig) -> tuple[nn.Module, nn.Module]:
-    """The reference networks: MLP → GRU → head for actor and critic (feed-forward if configured)."""
+    """The reference networks: MLP → GRU → head for actor and critic (feed-forward if configured).
+
+    The actor's head follows the env's action space: categorical for (Multi)Discrete, a diagonal
+    Gaussian (initial log-std ``config.log_std_init``) for Box.
+    """
+    _check_action_space(env)
     kwargs = dict(
         hidden=config.hidden,
         mlp_layers=config.mlp_layers,
@@ -215,7 +270,12 @@ def default_networks(env: MultiAgentEnv, config: MAPPOConfig) -> tuple[nn.Module
         recurrent=config.recurrent,
         layer_norm=config.layer_norm,
     )
-    return Actor(num_actions=action_nvec(env), **kwargs), Critic(**kwargs)
+    dim = action_dim(env)
+    if dim is not None:
+        actor = Actor(continuous_dim=dim, log_std_init=config.log_std_init, **kwargs)
+    else:
+        actor = Actor(num_actions=action_nvec(env), **kwargs)
+    return actor, Critic(**kwargs)
 
 
 # ------------------------------------------------------------------------------------------ trainer
@@ -241,8 +301,10 @@ class MAPPO:
         self.actor = actor if actor is not None else default_actor
         self.critic = critic if critic is not None else default_critic
         self.num_agents = env.num_agents
-        # A Discrete space's actions are scalars per agent; the head's are (..., 1).
-        self._discrete = isinstance(env.action_space(), Discrete)
+        # The head's actions are (..., K) or (..., D); env_actions maps them to the space's own shape
+        # (a Discrete scalar, a Box's shape, clipped to its bounds).
+        self.action_space = env.action_space()
+        self.continuous = isinstance(self.action_space, Box)
         self.batch = config.num_envs * env.num_agents
         self.steps_per_update = config.num_envs * config.rollout_len
         self.num_updates = max(1, config.total_env_steps // self.steps_per_update)
@@ -376,11 +438,10 @@ class MAPPO:
             critic_carry, value = self.critic.apply(
                 ts.critic_params, runner.critic_carry, critic_in, reset, method="step"
             )
-            env_actions = action.reshape((e, n, *action.shape[1:]))
-            if self._discrete:
-                env_actions = env_actions[..., 0]
+            # Box: the env gets the sample clipped to the bounds; `action` stays unclipped (see the top).
+            to_env = env_actions(self.action_space, action.reshape((e, n, *action.shape[1:])))
             next_obs, env_state, reward, terminated, truncated, info = self.env.step_batch(
-                jax.random.split(k_env, e), runner.env_state, env_actions, params
+                jax.random.split(k_env, e), runner.env_state, to_env, params
             )
             trunc = truncated & ~terminated
 
@@ -566,28 +627,17 @@ class MAPPO:
         cstate = ts.curriculum
         records = episodes["records"].reshape((-1, len(self.metric_names)))
         dones = episodes["dones"].reshape(-1)
-        cstate = cur.record_episodes(cstate, records, dones)
-        cstate = cstate.replace(stage_steps=cstate.stage_steps + self.steps_per_update)
-        promote = cur.should_promote(cstate, self.tables)
-        cstate = cur.mark_complete(cstate, self.tables)
-        cstate = cur.advance(cstate, promote)
+        cstate, promote = cur.step_curriculum(
+            cstate, self.tables, records, dones, self.steps_per_update
+        )
         # On promotion every env restarts under the new stage's params.
         runner = jax.lax.cond(
             promote,
             lambda: self._fresh_runner(k_reset, self.stage_params(cstate.stage)),
             lambda: runner,
         )
-
         n_done = jnp.sum(dones)
-        episode_means = {
-            f"episode/{name}": jnp.where(
-                n_done > 0,
-                jnp.sum(jnp.where(dones[:, None], records, 0.0), axis=0)[i]
-                / jnp.maximum(n_done, 1),
-                jnp.nan,
-            )
-            for i, name in enumerate(self.metric_names)
-        }
+        episode_means = cur.episode_means(self.metric_names, records, dones)
         metrics = {
             "policy_loss": jnp.mean(infos.policy_loss),
             "value_loss": jnp.mean(infos.value_loss),
@@ -609,6 +659,14 @@ class MAPPO:
             "promoted": promote.astype(jnp.float32),
             **episode_means,
         }
+        if self.continuous:
+            # The Gaussian's std after the update (state-independent for the default head, so one
+            # step on the rollout's first observations shows it): how much the policy still explores.
+            _, dist = self.actor.apply(
+                actor_params, traj.actor_h[0], traj.obs[0], traj.reset[0], method="step"
+            )
+            if isinstance(dist, DiagGaussian):
+                metrics["action_std"] = jnp.mean(dist.std)
         new_ts = TrainState(
             actor_params=actor_params,
             critic_params=critic_params,

@@ -2,6 +2,9 @@
 
 from stigmax.nets.core import (
     INVALID_LOGIT,
+    LOG_STD_INIT,
+    LOG_STD_MAX,
+    LOG_STD_MIN,
     MLP,
     POLICY_GAIN,
     RELU_GAIN,
@@ -9,8 +12,10 @@ from stigmax.nets.core import (
     Actor,
     CategoricalHead,
     Critic,
+    DiagGaussian,
     FeedForwardActor,
     FeedForwardCritic,
+    GaussianHead,
     MultiCategorical,
     RecurrentActor,
     RecurrentCritic,
@@ -23,6 +28,9 @@ from stigmax.nets.core import (
 
 __all__ = [
     "INVALID_LOGIT",
+    "LOG_STD_INIT",
+    "LOG_STD_MAX",
+    "LOG_STD_MIN",
     "MLP",
     "POLICY_GAIN",
     "RELU_GAIN",
@@ -30,8 +38,10 @@ __all__ = [
     "Actor",
     "CategoricalHead",
     "Critic",
+    "DiagGaussian",
     "FeedForwardActor",
     "FeedForwardCritic",
+    "GaussianHead",
     "MultiCategorical",
     "RecurrentActor",
     "RecurrentCritic",

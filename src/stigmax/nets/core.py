@@ -5,6 +5,8 @@ action distribution (JaxMARL copied its ``ScannedRNN`` into 14 files and a done-
 Defaults follow the MAPPO reference implementation (see ``shared/MAPPO_NOTES.md``): input LayerNorm,
 Linear → ReLU → LayerNorm blocks of width 64, orthogonal init (ReLU gain), one GRU with orthogonal weights
 and LayerNorm on its output, policy head gain 0.01, value head gain 1, invalid actions at logit −1e10.
+Continuous (Box) action spaces get a diagonal Gaussian head (:class:`GaussianHead`): the same small-gain
+linear mean, a state-independent learned log-std.
 
 Call conventions, shared by every actor and critic here:
 
@@ -86,12 +88,15 @@ class MLP(nn.Module):
         activation: one of ``relu``, ``tanh``, ``elu``, ``gelu``; sets the init gain too.
         layer_norm: LayerNorm after each block's activation.
         input_norm: LayerNorm on the raw input.
+        kernel_init: ``orthogonal`` (with the activation's gain, the default) or ``uniform``
+            (:func:`kernel_initializer`).
     """
 
     hidden: Sequence[int]
     activation: str = "relu"
     layer_norm: bool = True
     input_norm: bool = True
+    kernel_init: str = "orthogonal"
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -102,7 +107,7 @@ class MLP(nn.Module):
         for i, width in enumerate(self.hidden):
             x = nn.Dense(
                 width,
-                kernel_init=orthogonal(gain),
+                kernel_init=kernel_initializer(self.kernel_init, gain),
                 bias_init=nn.initializers.zeros,
                 name=f"dense_{i}",
             )(x)
@@ -110,6 +115,22 @@ class MLP(nn.Module):
             if self.layer_norm:
                 x = nn.LayerNorm(name=f"norm_{i}")(x)
         return x
+
+
+def kernel_initializer(kind: str, gain: float) -> nn.initializers.Initializer:
+    """Kernel initialiser by name: ``orthogonal`` (the stigmax convention, with ``gain``) or
+    ``uniform``, ``U(±1/√fan_in)`` (PyTorch's ``nn.Linear`` default, what the common SAC
+    implementations train with; ``gain`` is ignored). The orthogonal one costs about a second of
+    XLA compile per layer shape on CPU (a QR decomposition each).
+
+    Raises:
+        ValueError: naming the allowed kinds.
+    """
+    if kind == "uniform":
+        return nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+    if kind == "orthogonal":
+        return orthogonal(gain)
+    raise ValueError(f"unknown kernel_init {kind!r}; allowed: 'uniform', 'orthogonal'")
 
 
 # ------------------------------------------------------------------------------------------ GRU
@@ -266,6 +287,100 @@ class CategoricalHead(nn.Module):
         return MultiCategorical(logits=jnp.stack(groups, axis=-2))  # (..., K, max_n)
 
 
+LOG_STD_MIN = -5.0
+"""Smallest log-std a :class:`GaussianHead` uses (std ≈ 0.0067): keeps log-probs and ratios finite
+once the policy has become nearly deterministic."""
+LOG_STD_MAX = 2.0
+"""Largest log-std a :class:`GaussianHead` uses (std ≈ 7.4): beyond it samples of a [-1, 1] action
+are almost all clipped by the env, and exploring further tells the policy nothing."""
+LOG_STD_INIT = -0.5
+"""Default initial log-std (std ≈ 0.61): explores most of a [-1, 1] action range from the start."""
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@struct.dataclass
+class DiagGaussian:
+    """Independent normals, one per action dimension: the continuous counterpart of
+    :class:`MultiCategorical`, with the same interface (``sample``, ``log_prob``, ``entropy``, ``mode``).
+
+    Samples are *unbounded*: a trainer clips them to the action space's bounds only on the way to the
+    env, and stores and evaluates the log-probability of the unclipped sample (why: see
+    :mod:`stigmax.algos.mappo`). ``log_std`` usually has shape ``(D,)`` (state-independent) and
+    broadcasts against ``mean``.
+    """
+
+    mean: Array  # (..., D) float32
+    log_std: Array  # (D,) or (..., D) float32, already clipped to [LOG_STD_MIN, LOG_STD_MAX]
+
+    @property
+    def std(self) -> Array:
+        """Standard deviations, broadcast to ``mean``'s shape ``(..., D)``."""
+        return jnp.broadcast_to(jnp.exp(self.log_std), self.mean.shape)
+
+    def sample(self, key: Array) -> Array:
+        """Draws actions ``(..., D)`` float32: ``mean + std * ε``, ``ε ~ N(0, I)``."""
+        eps = jax.random.normal(key, self.mean.shape, jnp.float32)
+        return self.mean + self.std * eps
+
+    def log_prob(self, actions: Array) -> Array:
+        """Joint log-density ``(...)`` of ``actions (..., D)``: the sum over dimensions."""
+        z = (actions - self.mean) / self.std
+        log_std = jnp.broadcast_to(self.log_std, self.mean.shape)
+        return jnp.sum(-0.5 * jnp.square(z) - log_std - _LOG_SQRT_2PI, axis=-1)
+
+    def entropy(self) -> Array:
+        """Joint differential entropy ``(...)``: ``Σ_d (½ log(2πe) + log σ_d)``."""
+        log_std = jnp.broadcast_to(self.log_std, self.mean.shape)
+        return jnp.sum(0.5 + _LOG_SQRT_2PI + log_std, axis=-1)
+
+    def mode(self) -> Array:
+        """The mean ``(..., D)`` (greedy evaluation; the caller clips it to the bounds)."""
+        return self.mean
+
+
+class GaussianHead(nn.Module):
+    """Linear mean and a learned, state-independent log-std: a :class:`DiagGaussian` over ``R^D``.
+
+    The mean layer gets the categorical head's small gain (:data:`POLICY_GAIN`), so the initial policy
+    is centred on 0 for every observation and explores by its std alone. The log-std is one parameter
+    per dimension rather than an output of the network, as in PPO's reference continuous-control
+    setups: it cannot collapse on a few states, and the entropy bonus acts on it directly. It is
+    clipped to ``[log_std_min, log_std_max]`` where it is used (the parameter itself is free).
+
+    Attributes:
+        action_dim: ``D``, the number of action dimensions (``prod(shape)`` of the Box).
+        log_std_init: initial log-std of every dimension.
+        log_std_min: lower clip of the log-std.
+        log_std_max: upper clip of the log-std.
+    """
+
+    action_dim: int
+    log_std_init: float = LOG_STD_INIT
+    log_std_min: float = LOG_STD_MIN
+    log_std_max: float = LOG_STD_MAX
+
+    @nn.compact
+    def __call__(self, x: Array, action_mask: Array | None = None) -> DiagGaussian:
+        """``x (..., F) -> DiagGaussian`` with mean ``(..., D)``.
+
+        Raises:
+            ValueError: if an ``action_mask`` is given; a continuous action has no choices to mask.
+        """
+        if action_mask is not None:
+            raise ValueError("a continuous (Gaussian) action head takes no action_mask")
+        mean = nn.Dense(
+            self.action_dim,
+            kernel_init=orthogonal(POLICY_GAIN),
+            bias_init=nn.initializers.zeros,
+        )(x)
+        log_std = self.param(
+            "log_std", nn.initializers.constant(self.log_std_init), (self.action_dim,), jnp.float32
+        )
+        return DiagGaussian(
+            mean=mean, log_std=jnp.clip(log_std, self.log_std_min, self.log_std_max)
+        )
+
+
 class ValueHead(nn.Module):
     """Linear value head with gain 1: ``(..., F) -> (...)``."""
 
@@ -336,41 +451,70 @@ class Trunk(nn.Module):
         return initial_carry(batch, self.hidden, self.recurrent)
 
 
+ActionDist = MultiCategorical | DiagGaussian
+"""The action distributions an :class:`Actor` returns."""
+
+
 class Actor(nn.Module):
-    """:class:`Trunk` → :class:`CategoricalHead`; one network shared by all agents.
+    """:class:`Trunk` → action head; one network shared by all agents.
+
+    The head follows the action space: :class:`CategoricalHead` for a (Multi)Discrete one
+    (``num_actions``), :class:`GaussianHead` for a Box (``continuous_dim``). ``continuous_dim`` is an
+    added optional field, so actors built before it existed (``Actor(num_actions=...)``, their
+    checkpoints and their export) are unchanged; the categorical parameter tree is the same as before.
 
     Attributes:
-        num_actions: ``nvec`` of the (Multi)Discrete action space.
+        num_actions: ``nvec`` of the (Multi)Discrete action space; empty for a continuous actor.
         hidden: width of the MLP blocks and of the GRU state.
         mlp_layers: number of MLP blocks before the GRU.
         activation: MLP activation name.
         recurrent: MLP → GRU → head when True, MLP → head when False.
         layer_norm: LayerNorms in the trunk (see :class:`Trunk`).
+        continuous_dim: ``D`` of a Box action space (``prod(shape)``): a Gaussian head instead.
+        log_std_init: the Gaussian head's initial log-std (ignored for a categorical head).
     """
 
-    num_actions: Sequence[int]
+    num_actions: Sequence[int] = ()
     hidden: int = 64
     mlp_layers: int = 2
     activation: str = "relu"
     recurrent: bool = True
     layer_norm: bool = True
+    continuous_dim: int | None = None
+    log_std_init: float = LOG_STD_INIT
+
+    @property
+    def continuous(self) -> bool:
+        """Whether this actor has a Gaussian head (a Box action space)."""
+        return self.continuous_dim is not None
 
     def setup(self) -> None:
         self.trunk = Trunk(
             self.hidden, self.mlp_layers, self.activation, self.recurrent, self.layer_norm
         )
-        self.head = CategoricalHead(self.num_actions)
+        if self.continuous_dim is not None:
+            if tuple(self.num_actions):
+                raise ValueError(
+                    "Actor: give either num_actions (discrete) or continuous_dim (Box), not both"
+                )
+            if int(self.continuous_dim) < 1:
+                raise ValueError(f"Actor: continuous_dim must be >= 1, got {self.continuous_dim}")
+            self.head = GaussianHead(int(self.continuous_dim), self.log_std_init)
+        else:
+            if not tuple(self.num_actions):
+                raise ValueError("Actor: needs num_actions (discrete) or continuous_dim (Box)")
+            self.head = CategoricalHead(self.num_actions)
 
     def __call__(
         self, carry: Array, obs: Array, resets: Array, action_mask: Array | None = None
-    ) -> tuple[Array, MultiCategorical]:
+    ) -> tuple[Array, ActionDist]:
         """``carry (B, H), obs (T, B, F), resets (T, B)[, mask (T, B, sum(n))] -> (carry, dist (T, B))``."""
         carry, h = self.trunk(carry, obs, resets)
         return carry, self.head(h, action_mask)
 
     def step(
         self, carry: Array, obs: Array, reset: Array, action_mask: Array | None = None
-    ) -> tuple[Array, MultiCategorical]:
+    ) -> tuple[Array, ActionDist]:
         """``carry (B, H), obs (B, F), reset (B,)[, mask (B, sum(n))] -> (carry, dist (B,))``."""
         carry, h = self.trunk.step(carry, obs, reset)
         return carry, self.head(h, action_mask)

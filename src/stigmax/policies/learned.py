@@ -13,12 +13,34 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
-from stigmax.core.spaces import Discrete
+from stigmax.core.spaces import Box, Discrete, Space
 from stigmax.policies.base import Policy
 
 Array = jax.Array
+
+
+def env_actions(space: Space, actions: Array) -> Array:
+    """An action head's output ``(..., K)`` or ``(..., D)`` as the env takes it, for any leading axes.
+
+    * Discrete: the single sub-action ``(..., 1)`` becomes the scalar ``(...)``.
+    * MultiDiscrete: unchanged.
+    * Box: clipped to the bounds and reshaped to ``(..., *space.shape)``. A Gaussian policy's samples
+      and mean are unbounded; clipping here, at the env boundary only, is what PPO trainers store the
+      unclipped sample's log-probability for (see :mod:`stigmax.algos.mappo`). Actions already inside
+      the bounds (e.g. a tanh-squashed policy's) pass unchanged.
+    """
+    if isinstance(space, Discrete):
+        return actions[..., 0]
+    if isinstance(space, Box):
+        shape = tuple(space.shape)
+        low = np.broadcast_to(np.asarray(space.low, np.float32), shape).reshape(-1)
+        high = np.broadcast_to(np.asarray(space.high, np.float32), shape).reshape(-1)
+        clipped = jnp.clip(actions.astype(jnp.float32), jnp.asarray(low), jnp.asarray(high))
+        return clipped.reshape((*actions.shape[:-1], *shape))
+    return actions
 
 
 class LearnedPolicy(Policy):
@@ -28,7 +50,8 @@ class LearnedPolicy(Policy):
         env: the environment the policy acts in (observation width must match the actor's input).
         actor: the flax actor module (the :class:`stigmax.nets.Actor` call convention).
         params: its trained parameters.
-        deterministic: act greedily (the mode of each sub-action) instead of sampling.
+        deterministic: act greedily (the mode of each sub-action; a Gaussian's mean) instead of
+            sampling. Box actions are clipped to the space's bounds either way.
     """
 
     name = "learned"
@@ -44,7 +67,7 @@ class LearnedPolicy(Policy):
         self.actor = actor
         self.params = params
         self.deterministic = deterministic
-        self._discrete = isinstance(env.action_space(), Discrete)
+        self._space = env.action_space()
 
     def init_carry(self, num_agents: int) -> Array:
         return self.actor.initialize_carry(num_agents)
@@ -54,6 +77,4 @@ class LearnedPolicy(Policy):
         no_reset = jnp.zeros((obs.shape[0],), bool)
         carry, dist = self.actor.apply(self.params, carry, obs, no_reset, method="step")
         actions = dist.mode() if self.deterministic else dist.sample(key)
-        if self._discrete:
-            actions = actions[..., 0]
-        return actions, carry
+        return env_actions(self._space, actions), carry
