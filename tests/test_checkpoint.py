@@ -109,6 +109,24 @@ def test_round_trip_bit_identical(ckpt_dir: Path) -> None:
     assert meta["loss"] == np.float32(0.5)  # the caller's dict is not rewritten
 
 
+def test_zero_size_leaves_round_trip(ckpt_dir: Path) -> None:
+    # A feed-forward trainer's hidden states are (B, 0) arrays; orbax alone refuses to write them.
+    state = {
+        "carry": jnp.zeros((6, 0), jnp.float32),
+        "w": jnp.arange(4.0),
+        "i": np.zeros((0,), np.int32),
+    }
+    with Checkpointer(ckpt_dir) as ckpt:
+        ckpt.save(1, state, {})
+        restored, _ = ckpt.restore(jax.eval_shape(lambda: state))
+        assert restored["carry"].shape == (6, 0) and restored["carry"].dtype == jnp.float32
+        assert restored["i"].shape == (0,)
+        np.testing.assert_array_equal(restored["w"], np.arange(4.0))
+        # The layout still records the real shape: a template with another empty shape is refused.
+        with pytest.raises(ValueError, match="carry"):
+            ckpt.restore({**state, "carry": jnp.zeros((5, 0), jnp.float32)})
+
+
 def test_abstract_template_and_new_instance(ckpt_dir: Path) -> None:
     state = make_state(2)
     with Checkpointer(ckpt_dir) as ckpt:

@@ -23,6 +23,10 @@ template's dtypes, and its shape errors do not say which leaf they are about. Ch
 the template against the stored layout first gives one precise error instead of a silently wrong
 restore (a bfloat16 template would otherwise quietly truncate float32 parameters).
 
+Zero-size arrays (a feed-forward trainer's empty ``(B, 0)`` hidden states) are stored as one-element
+placeholders and restored as zeros of the template's shape: orbax refuses to write arrays without
+elements, and an array without elements holds no data to lose.
+
 One writer per directory is assumed: orbax tracks the steps it prunes in memory.
 """
 
@@ -55,6 +59,28 @@ _ITEMS = (_STATE, _META, _LAYOUT)
 _REQUIRED_ITEMS = (_STATE, _META)  # layout is optional so checkpoints without it still restore
 _COMMIT_MARKER = "commit_success.txt"  # orbax's atomicity_types.COMMIT_SUCCESS_FILE
 _LAYOUT_VERSION = 1
+
+
+def _is_empty(x: Any) -> bool:
+    shape = getattr(x, "shape", None)
+    return shape is not None and hasattr(x, "dtype") and int(np.prod(shape)) == 0
+
+
+def _fill_empty(tree: PyTree) -> PyTree:
+    """Zero-size leaves replaced by one-element placeholders of the same dtype (see the top)."""
+    return jax.tree_util.tree_map(lambda x: np.zeros((1,), x.dtype) if _is_empty(x) else x, tree)
+
+
+def _fill_empty_template(template: PyTree) -> PyTree:
+    return jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct((1,), x.dtype) if _is_empty(x) else x, template
+    )
+
+
+def _unfill_empty(restored: PyTree, template: PyTree) -> PyTree:
+    return jax.tree_util.tree_map(
+        lambda r, t: jax.numpy.zeros(t.shape, t.dtype) if _is_empty(t) else r, restored, template
+    )
 
 
 @contextlib.contextmanager
@@ -342,7 +368,7 @@ class Checkpointer(Closing):
         layout = {"version": _LAYOUT_VERSION, "leaves": [x.to_json() for x in _layout(state)]}
         args = ocp.args.Composite(
             **{
-                _STATE: ocp.args.StandardSave(state),
+                _STATE: ocp.args.StandardSave(_fill_empty(state)),
                 _META: ocp.args.JsonSave(meta),
                 _LAYOUT: ocp.args.JsonSave(layout),
             }
@@ -381,14 +407,17 @@ class Checkpointer(Closing):
                 )[_LAYOUT]
             _check_template(template, [_Leaf.from_json(x) for x in raw["leaves"]], where)
         args = ocp.args.Composite(
-            **{_STATE: ocp.args.StandardRestore(template), _META: ocp.args.JsonRestore()}
+            **{
+                _STATE: ocp.args.StandardRestore(_fill_empty_template(template)),
+                _META: ocp.args.JsonRestore(),
+            }
         )
         try:
             with _quiet_orbax():
                 restored = self._manager.restore(step, args=args)
         except ValueError as err:  # checkpoints without a layout: orbax's own structure checks
             raise ValueError(f"cannot restore {where} into the template: {err}") from err
-        return restored[_STATE], restored[_META]
+        return _unfill_empty(restored[_STATE], template), restored[_META]
 
     def restore_metadata(self, step: int | None = None) -> dict[str, Any]:
         """Only the metadata of checkpoint ``step`` (None: the latest), without reading arrays."""
