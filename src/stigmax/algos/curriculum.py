@@ -341,6 +341,13 @@ def step_curriculum(
     return advance(state, promote), promote
 
 
+def episode_records(names: Sequence[str], metrics: Mapping[str, Array], ep_return: Array) -> Array:
+    """``(E, M)``: each env's episode metrics in ``names`` order, the return so far last (the
+    :data:`RETURN_METRIC` that ``names`` ends with): what :func:`step_curriculum` and
+    :func:`episode_means` read."""
+    return jnp.stack([metrics[k] for k in names[:-1]] + [ep_return], axis=1)
+
+
 def episode_means(names: Sequence[str], records: Array, done: Array) -> dict[str, Array]:
     """``episode/NAME``: the mean of each metric over the episodes that finished (NaN if none)."""
     n_done = jnp.sum(done)

@@ -76,7 +76,7 @@ from stigmax.algos.ppo_core import (
     ppo_losses,
 )
 from stigmax.core import params as P
-from stigmax.core.env import MultiAgentEnv
+from stigmax.core.env import MultiAgentEnv, next_global_state
 from stigmax.core.spaces import Box, Discrete, MultiDiscrete
 from stigmax.nets import LOG_STD_INIT, LOG_STD_MAX, LOG_STD_MIN, Actor, Critic, DiagGaussian
 from stigmax.policies.learned import env_actions
@@ -287,6 +287,9 @@ class MAPPO:
     single pure ``train(key)``. All are jittable and ``vmap`` over seeds.
     """
 
+    CARRIED_FIELDS = ("actor_params", "critic_params", "actor_opt", "critic_opt", "value_stats")
+    """The :class:`TrainState` fields a curriculum phase switch keeps (``stigmax.train.transfer``)."""
+
     def __init__(
         self,
         env: MultiAgentEnv,
@@ -461,24 +464,16 @@ class MAPPO:
                 jnp.any(trunc), final_values, lambda: jnp.zeros((self.batch,), jnp.float32)
             )
             done = info["episode_done"]  # (E,)
-            # The next step's critic input. Where no episode ended it is the final global state
-            # the env already computed; only reset envs need theirs recomputed.
             if cfg.critic == "local":
                 next_critic_in = next_obs
             else:
-                next_critic_in = jax.lax.cond(
-                    jnp.any(done),
-                    lambda: jnp.where(
-                        done[:, None, None],
-                        self._critic_input(next_obs, env_state, params),
-                        info["final_global_state"],
-                    ),
-                    lambda: info["final_global_state"],
+                next_critic_in = next_global_state(
+                    done,
+                    info["final_global_state"],
+                    lambda: self._critic_input(next_obs, env_state, params),
                 )
             ep_return = runner.ep_return + jnp.sum(reward, axis=1)
-            record = jnp.stack(
-                [info["metrics"][k] for k in self.metric_names[:-1]] + [ep_return], axis=1
-            )  # (E, M)
+            record = cur.episode_records(self.metric_names, info["metrics"], ep_return)
             transition = Transition(
                 obs=obs,
                 critic_in=critic_in,

@@ -72,7 +72,7 @@ from flax import struct
 from stigmax.algos import curriculum as cur
 from stigmax.algos.ppo_core import masked_mean
 from stigmax.core import params as P
-from stigmax.core.env import MultiAgentEnv
+from stigmax.core.env import MultiAgentEnv, next_global_state
 from stigmax.core.spaces import Box
 from stigmax.nets.core import MLP, POLICY_GAIN, VALUE_GAIN, kernel_initializer
 
@@ -604,6 +604,10 @@ class SAC:
         critic: critic module, ``(inputs, action) -> (num_qs, ...)``.
     """
 
+    CARRIED_FIELDS = (*LEARNER_FIELDS, "buffer")
+    """The :class:`TrainState` fields a curriculum phase switch keeps (``stigmax.train.transfer``):
+    the learner and its replay buffer (off-policy rows stay valid across env changes)."""
+
     def __init__(
         self,
         env: MultiAgentEnv,
@@ -878,21 +882,13 @@ class SAC:
         if self._global():
             rows["state"] = self._flat(runner.state)
             rows["next_state"] = self._flat(info["final_global_state"])
-            # Where no episode ended the final global state is the next one; only reset envs need
-            # theirs recomputed.
-            next_state = jax.lax.cond(
-                jnp.any(done),
-                lambda: jnp.where(
-                    done[:, None, None],
-                    self._state_of(next_obs, env_state, params),
-                    info["final_global_state"],
-                ),
-                lambda: info["final_global_state"],
+            next_state = next_global_state(
+                done,
+                info["final_global_state"],
+                lambda: self._state_of(next_obs, env_state, params),
             )
         ep_return = runner.ep_return + jnp.sum(reward, axis=1)
-        records = jnp.stack(
-            [info["metrics"][k] for k in self.metric_names[:-1]] + [ep_return], axis=1
-        )  # (E, M)
+        records = cur.episode_records(self.metric_names, info["metrics"], ep_return)
         runner = RunnerState(
             env_state=env_state,
             obs=next_obs,

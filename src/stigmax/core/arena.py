@@ -9,6 +9,8 @@ Coordinates are world units (metres), origin at the bottom-left corner, the aren
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -231,3 +233,77 @@ def spawn_discs(
     far = jnp.full((num, 2), _FAR, jnp.float32)
     _, (centres, ok) = jax.lax.scan(place, far, jnp.arange(num))
     return centres.astype(jnp.float32), ok
+
+
+def random_obstacles(
+    k_radii: Array,
+    k_centres: Array,
+    k_rects: Array,
+    max_circles: int,
+    max_rects: int,
+    params: Any,
+    bounds: Array,
+    size: Array | float,
+    keep_out: Array | None = None,
+) -> Obstacles:
+    """A random obstacle layout: ``max_circles`` discs, then ``max_rects`` axis-aligned rectangles.
+
+    The scenarios with obstacles (``foraging-v0``, ``flocking-v0``) share this, so "obstacle
+    density" means the same thing in each. ``params`` supplies ``num_circle_obstacles`` /
+    ``num_rect_obstacles`` (the active share of the slots: inactive ones are laid out too, so
+    raising the count in a curriculum adds obstacles without moving the others),
+    ``circle_min_radius`` / ``circle_max_radius``, ``rect_min_length`` / ``rect_max_length`` (long
+    side), ``rect_min_width`` / ``rect_max_width`` (short side; which side lies along x is a coin
+    flip) and ``obstacle_gap``. Centres are placed by :func:`spawn_discs` inside ``bounds`` with the
+    largest possible footprint as clearance, so every obstacle is clear of the walls, of the
+    ``keep_out`` discs and of those placed before it by ``obstacle_gap``; rectangles avoid the discs.
+    """
+
+    def place(key: Array, count: int, clearance: Array, placed: Obstacles) -> Array:
+        centres, _ = spawn_discs(
+            key,
+            count,
+            clearance,
+            bounds,
+            placed,
+            size,
+            size,
+            gap=params.obstacle_gap,
+            keep_out=keep_out,
+        )
+        return centres
+
+    obstacles = Obstacles.empty(max_circles, max_rects)
+    if max_circles:
+        radii = jax.random.uniform(
+            k_radii,
+            (max_circles,),
+            minval=params.circle_min_radius,
+            maxval=params.circle_max_radius,
+        )
+        # Nothing placed yet: zero slots, not empty ones (XLA would constant-fold them slowly).
+        centres = place(k_centres, max_circles, params.circle_max_radius, Obstacles.empty())
+        obstacles = obstacles.replace(
+            circles=jnp.concatenate([centres, radii[:, None]], axis=1).astype(jnp.float32),
+            circle_active=jnp.arange(max_circles) < params.num_circle_obstacles,
+        )
+    if max_rects:
+        k_long, k_short, k_flip, k_place = jax.random.split(k_rects, 4)
+        long_side = jax.random.uniform(
+            k_long, (max_rects,), minval=params.rect_min_length, maxval=params.rect_max_length
+        )
+        short_side = jax.random.uniform(
+            k_short, (max_rects,), minval=params.rect_min_width, maxval=params.rect_max_width
+        )
+        flip = jax.random.bernoulli(k_flip, 0.5, (max_rects,))
+        ext = jnp.stack(
+            [jnp.where(flip, long_side, short_side), jnp.where(flip, short_side, long_side)], 1
+        )
+        half_diagonal = jnp.sqrt(params.rect_max_length**2 + params.rect_max_width**2) / 2
+        circles_only = obstacles.replace(rects=jnp.zeros((0, 4)), rect_active=jnp.zeros(0, bool))
+        centres = place(k_place, max_rects, half_diagonal, circles_only)
+        obstacles = obstacles.replace(
+            rects=jnp.concatenate([centres - ext / 2, centres + ext / 2], 1).astype(jnp.float32),
+            rect_active=jnp.arange(max_rects) < params.num_rect_obstacles,
+        )
+    return obstacles

@@ -29,6 +29,7 @@ Conventions (agents always on the leading axis):
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
 import jax
@@ -133,6 +134,17 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
     @abc.abstractmethod
     def action_space(self, params: ParamsT | None = None) -> Space:
         """The action space of one agent."""
+
+    def observation_prefixes(self) -> tuple[int, ...]:
+        """Widths ``w`` for which ``obs[..., :w]`` is, feature for feature, the observation of
+        another configuration of this env; the full width always is one.
+
+        An env that can append optional features (``flocking-v0``'s ``extended_obs`` block for the
+        classical models) lists the width without them, so a policy trained without the block acts
+        in an env that has it on the prefix it was trained on
+        (:func:`stigmax.policies.learned.observation_width_for`): one env, every policy.
+        """
+        return (int(self.observation_space().shape[-1]),)
 
     def alive_of(self, state: StateT) -> Array:
         """The ``(num_agents,)`` alive mask of a state (wrappers look inside theirs)."""
@@ -259,6 +271,9 @@ class Wrapper(MultiAgentEnv):
     def observation_space(self, params: Any = None) -> Space:
         return self.env.observation_space(params)
 
+    def observation_prefixes(self) -> tuple[int, ...]:
+        return self.env.observation_prefixes()
+
     def action_space(self, params: Any = None) -> Space:
         return self.env.action_space(params)
 
@@ -275,3 +290,20 @@ class Wrapper(MultiAgentEnv):
         while isinstance(env, Wrapper):
             env = env.env
         return env
+
+
+def next_global_state(
+    done: Array, final_global_state: Array, recompute: Callable[[], Array]
+) -> Array:
+    """The global state ``(E, N, G)`` of the states an auto-resetting :meth:`~MultiAgentEnv.step_batch`
+    returned, for trainers whose critic reads it.
+
+    Where no episode ended (``done`` ``(E,)`` false) it is ``info["final_global_state"]``, which the
+    step already computed; ``recompute()`` (the global state of the returned states) is evaluated
+    only when some environment was reset, and used only for those.
+    """
+    return jax.lax.cond(
+        jnp.any(done),
+        lambda: jnp.where(done[:, None, None], recompute(), final_global_state),
+        lambda: final_global_state,
+    )

@@ -581,6 +581,11 @@ class FlockingEnv(MultiAgentEnv[FlockingState, FlockingParams]):
         bound = 2.0 if self.config.extended_obs else 1.0
         return Box(low=-bound, high=bound, shape=(self.obs_dim,))
 
+    def observation_prefixes(self) -> tuple[int, ...]:
+        """The document's 54 features come first, so a policy trained on them (no extended block)
+        acts in an env with the block on as well."""
+        return tuple(sorted({NUM_OBS, self.obs_dim}))
+
     def action_space(self, params: FlockingParams | None = None) -> Box:
         return Box(low=-1.0, high=1.0, shape=(2,))
 
@@ -624,57 +629,17 @@ class FlockingEnv(MultiAgentEnv[FlockingState, FlockingParams]):
             [leader_pos, (half * math.sqrt(2.0) + params.start_clearance)[None]]
         )[None]
 
-        obstacles = arena.Obstacles.empty(c.max_circle_obstacles, c.max_rect_obstacles)
-
-        def place(k: Array, count: int, clearance: Array, placed: arena.Obstacles) -> Array:
-            centres, _ = arena.spawn_discs(
-                k,
-                count,
-                clearance,
-                bounds,
-                placed,
-                size,
-                size,
-                gap=params.obstacle_gap,
-                keep_out=keep,
-            )
-            return centres
-
-        if c.max_circle_obstacles:
-            m = c.max_circle_obstacles
-            radii = jax.random.uniform(
-                ks[1], (m,), minval=params.circle_min_radius, maxval=params.circle_max_radius
-            )
-            # Nothing placed yet: zero slots, not empty ones (XLA would constant-fold them slowly).
-            centres = place(ks[2], m, params.circle_max_radius, arena.Obstacles.empty())
-            obstacles = obstacles.replace(
-                circles=jnp.concatenate([centres, radii[:, None]], axis=1).astype(jnp.float32),
-                circle_active=jnp.arange(m) < params.num_circle_obstacles,
-            )
-        if c.max_rect_obstacles:
-            m = c.max_rect_obstacles
-            k_long, k_short, k_flip, k_place = jax.random.split(ks[3], 4)
-            long_side = jax.random.uniform(
-                k_long, (m,), minval=params.rect_min_length, maxval=params.rect_max_length
-            )
-            short_side = jax.random.uniform(
-                k_short, (m,), minval=params.rect_min_width, maxval=params.rect_max_width
-            )
-            flip = jax.random.bernoulli(k_flip, 0.5, (m,))
-            ext = jnp.stack(
-                [jnp.where(flip, long_side, short_side), jnp.where(flip, short_side, long_side)], 1
-            )
-            half_diagonal = jnp.sqrt(params.rect_max_length**2 + params.rect_max_width**2) / 2
-            circles_only = obstacles.replace(
-                rects=jnp.zeros((0, 4)), rect_active=jnp.zeros(0, bool)
-            )
-            centres = place(k_place, m, half_diagonal, circles_only)
-            obstacles = obstacles.replace(
-                rects=jnp.concatenate([centres - ext / 2, centres + ext / 2], 1).astype(
-                    jnp.float32
-                ),
-                rect_active=jnp.arange(m) < params.num_rect_obstacles,
-            )
+        obstacles = arena.random_obstacles(
+            ks[1],
+            ks[2],
+            ks[3],
+            c.max_circle_obstacles,
+            c.max_rect_obstacles,
+            params,
+            bounds,
+            size,
+            keep,
+        )
         angle_c = jax.random.uniform(ks[4], (c.max_circle_obstacles,), maxval=2 * jnp.pi)
         angle_r = jax.random.uniform(ks[5], (c.max_rect_obstacles,), maxval=2 * jnp.pi)
         circle_dir = jnp.stack([jnp.cos(angle_c), jnp.sin(angle_c)], -1).astype(jnp.float32)

@@ -323,52 +323,17 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
                 jnp.concatenate([sources, jnp.full((c.num_food_sources, 1), margin)], axis=1),
             ]
         )
-        obstacles = no_obstacles
-
-        def place(key: Array, count: int, clearance: Array, placed: arena.Obstacles) -> Array:
-            # Centres clear of the walls, the keep-out discs and what is placed, by the gap.
-            centres, _ = arena.spawn_discs(
-                key,
-                count,
-                clearance,
-                bounds,
-                placed,
-                size,
-                size,
-                gap=params.obstacle_gap,
-                keep_out=keep,
-            )
-            return centres
-
-        if c.max_circle_obstacles:
-            m = c.max_circle_obstacles
-            radii = jax.random.uniform(
-                k_circ, (m,), minval=params.circle_min_radius, maxval=params.circle_max_radius
-            )
-            centres = place(jax.random.fold_in(k_circ, 1), m, params.circle_max_radius, obstacles)
-            obstacles = obstacles.replace(
-                circles=jnp.concatenate([centres, radii[:, None]], axis=1),
-                circle_active=jnp.arange(m) < params.num_circle_obstacles,
-            )
-        if c.max_rect_obstacles:
-            m = c.max_rect_obstacles
-            k_long, k_short, k_flip, k_place = jax.random.split(k_rect, 4)
-            long_side = jax.random.uniform(
-                k_long, (m,), minval=params.rect_min_length, maxval=params.rect_max_length
-            )
-            short_side = jax.random.uniform(
-                k_short, (m,), minval=params.rect_min_width, maxval=params.rect_max_width
-            )
-            flip = jax.random.bernoulli(k_flip, 0.5, (m,))
-            wx = jnp.where(flip, long_side, short_side)
-            wy = jnp.where(flip, short_side, long_side)
-            half_diagonal = jnp.sqrt(params.rect_max_length**2 + params.rect_max_width**2) / 2
-            centres = place(k_place, m, half_diagonal, obstacles)
-            lo, hi = centres - jnp.stack([wx, wy], 1) / 2, centres + jnp.stack([wx, wy], 1) / 2
-            obstacles = obstacles.replace(
-                rects=jnp.concatenate([lo, hi], axis=1),
-                rect_active=jnp.arange(m) < params.num_rect_obstacles,
-            )
+        obstacles = arena.random_obstacles(
+            k_circ,
+            jax.random.fold_in(k_circ, 1),
+            k_rect,
+            c.max_circle_obstacles,
+            c.max_rect_obstacles,
+            params,
+            bounds,
+            size,
+            keep,
+        )
 
         # Agents start around the nest; the region grows with the swarm so large swarms fit.
         half = params.nest_radius + 0.35 * jnp.sqrt(float(n)) * c.agent_radius / 0.2
