@@ -646,3 +646,28 @@ def test_check_params_rejects_inconsistent_settings() -> None:
         ENV.replace_params(num_circle_obstacles=4)
     with pytest.raises(ValueError, match="unknown key"):
         stigmax.make("flocking-v0", num_followers=3)
+
+
+def test_a_policy_of_the_54_features_reads_them_as_a_prefix_of_the_extended_env():
+    from stigmax.nets.core import Actor
+    from stigmax.policies.learned import LearnedPolicy, observation_width_for
+
+    assert ENV.observation_prefixes() == (54,)
+    assert EXT.observation_prefixes() == (54, EXT.obs_dim) and EXT.obs_dim > 54
+    assert observation_width_for(EXT, 54, "p") == 54
+    assert observation_width_for(ENV, 54, "p") is None
+    with pytest.raises(ValueError, match=r"p expects observations of 60 features, but flocking-v0"):
+        observation_width_for(EXT, 60, "p")
+    actor = Actor(hidden=8, recurrent=False, layer_norm=False, continuous_dim=2)
+    obs = jax.random.uniform(jax.random.PRNGKey(0), (N, EXT.obs_dim), minval=-1.0, maxval=1.0)
+    params = actor.init(
+        jax.random.PRNGKey(1), actor.initialize_carry(N), obs[None, :, :54], jnp.zeros((1, N), bool)
+    )
+    on_prefix = LearnedPolicy(EXT, actor, params, obs_width=54)
+    whole = LearnedPolicy(ENV, actor, params)
+    a, _ = on_prefix.act(jax.random.PRNGKey(2), obs, on_prefix.init_carry(N))
+    b, _ = whole.act(jax.random.PRNGKey(2), obs[:, :54], whole.init_carry(N))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The extended features are really cut: changing them changes nothing.
+    c, _ = on_prefix.act(jax.random.PRNGKey(2), obs.at[:, 54:].set(0.0), on_prefix.init_carry(N))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(c))

@@ -350,7 +350,10 @@ def test_load_policy_acts_like_a_scripted_policy(cue_registered, tmp_path):
     # Evaluation treats it like any policy; make_policy accepts the run directory too.
     metrics = evaluate(env, make_policy(str(run), env), jax.random.PRNGKey(2), 3)
     assert metrics["hits"].shape == (3,)
-    with pytest.raises(ValueError, match="expects observations of shape"):
+    with pytest.raises(
+        ValueError,
+        match=r"expects observations of \d+ features, but foraging-v0 gives \d+ \(widths",
+    ):
         stigmax.load_policy(run, env=stigmax.make("foraging-v0"))
     # `stigmax run` rolls the trained swarm out like any named policy.
     from stigmax.cli import main
@@ -601,3 +604,72 @@ def test_continuous_run_trains_loads_greedily_and_refuses_export(reach_registere
         X.export_onnx(run, out)
     assert X.main_export([str(run), "--onnx", str(out)]) == 1
     assert not out.exists()
+
+
+def _sac_config():
+    """SAC through the runner: phase A 2 arenas of 1 agent for 6 updates, phase B 2 of 2 agents."""
+    return {
+        "env": "reachtest-v0",
+        "algorithm": "sac",
+        "env_config": {"num_agents": 2, "max_steps": 4},
+        "algo": {
+            "num_envs": 2,
+            "total_env_steps": 2 * 12,
+            "buffer_size": 64,
+            "batch_size": 8,
+            "learning_starts": 4,
+            "updates_per_step": 2,
+            "hidden": "16,16",
+        },
+        "curriculum": {
+            "window": 2,
+            "stages": [
+                {"name": "A", "env_config": {"num_agents": 1}, "budget": 2 * 6},
+                {"name": "B"},
+            ],
+        },
+        "run": {
+            "log_every": 3,
+            "eval_every": 6,
+            "eval_episodes": 2,
+            "checkpoint_every": 3,
+            "progress": False,
+        },
+    }
+
+
+def test_sac_runs_through_the_runner_resumes_exactly_and_keeps_its_buffer(
+    reach_registered, tmp_path
+):
+    import stigmax
+    from stigmax.algos.sac import SAC
+    from stigmax.runlog import MetricsLog
+    from stigmax.train import build, load_run, train
+
+    straight = train(_sac_config(), out=tmp_path / "straight")
+    half = train(_sac_config(), out=tmp_path / "half", max_updates=3)
+    train(None, resume=half)  # switches phase at update 6, after the resume
+    setup, a = load_run(straight)
+    _, b = load_run(half)
+    assert isinstance(setup.trainer, SAC) and setup.config["algorithm"] == "sac"
+    assert [p.env.num_agents for p in setup.phases] == [1, 2]
+    assert int(a.update) == int(b.update) == 12 and int(b.env_steps) == 24
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The buffer crossed the phase switch: 6 updates x 2 arenas x 1 agent, then 6 x 2 x 2 rows.
+    assert int(a.buffer.size) == 6 * 2 + 6 * 4
+    # Learning needs 4 env steps done and 8 rows stored: from update 4 on (6 rows after update 3).
+    assert int(a.grad_steps) == 2 * (12 - 3)
+    records = MetricsLog.read(half / "metrics.jsonl")
+    assert [r["phase"] for r in records] == [0, 0, 1, 1]
+    assert "eval/return" in records[-1] and "critic_loss" in records[-1]
+    policy = stigmax.load_policy(straight)
+    obs, _ = policy.env.reset(jax.random.PRNGKey(0))
+    actions, _ = policy.act(jax.random.PRNGKey(1), obs, policy.init_carry(2))
+    assert actions.shape == (2, 2) and np.all(np.abs(np.asarray(actions)) <= 1.0)
+    with pytest.raises(ValueError, match=r"'algorithm' = 'ppo' is not one of mappo, sac"):
+        build({**_sac_config(), "algorithm": "ppo"})
+    with pytest.raises(ValueError, match=r"sac: unknown key 'epochs'"):
+        build({**_sac_config(), "algo": {"epochs": 3}})
+    with pytest.raises(ValueError, match="'algorithm' takes a value, not keys"):
+        train(_sac_config(), {"algorithm.x": 1}, out=tmp_path / "bad")

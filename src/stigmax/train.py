@@ -1,18 +1,22 @@
 """The training runner behind ``stigmax train``: config → run directory → checkpoints → policy.
 
-A train config is a YAML mapping with four sections, every key validated::
+A train config is a YAML mapping, every key validated::
 
     env: foraging-v0            # registered env id
+    algorithm: mappo            # mappo (MAPPO/IPPO, stigmax.algos.mappo) or sac (stigmax.algos.sac)
     env_config: {...}           # make(env, **env_config): static config and default params
-    algo: {...}                 # MAPPOConfig overrides (stigmax.algos.mappo)
+    algo: {...}                 # the algorithm's config overrides (MAPPOConfig or SACConfig)
     curriculum: {window, stages: [{name, params, metric, threshold, budget}, ...]}   # optional
     run: {...}                  # RunConfig below: seed, logging, evaluation, checkpoints
 
-``--set section.key=value`` overrides any entry (``--set algo.actor_lr=1e-3``). A run directory holds the
+``--set section.key=value`` overrides any entry (``--set algo.actor_lr=1e-3``; ``--set algorithm=sac``
+takes a plain value, like ``env``). A run directory holds the
 resolved ``config.yaml``, ``metrics.jsonl`` (one line per logged chunk of updates, plus evaluation
 lines), TensorBoard events under ``tb/`` and orbax checkpoints under ``checkpoints/``. Checkpoints hold
-the whole :class:`~stigmax.algos.mappo.TrainState` (params, optimiser states, value-normaliser moments,
-env states, hidden states, PRNG key, counters, curriculum position), so ``--resume`` continues exactly:
+the algorithm's whole train state (:class:`stigmax.algos.mappo.TrainState`: params, optimiser states,
+value-normaliser moments, env states, hidden states, PRNG key, counters, curriculum position;
+:class:`stigmax.algos.sac.TrainState` adds target critics, the temperature and the replay buffer), so
+``--resume`` continues exactly:
 ``N`` updates straight and ``N/2`` + resume + ``N/2`` give bit-identical parameters.
 
 Training runs in jitted chunks of ``log_every`` updates; between chunks the host logs, checks for NaN
@@ -35,14 +39,23 @@ import numpy as np
 import yaml
 
 from stigmax.algos import curriculum as cur
-from stigmax.algos.mappo import MAPPO, TrainState, make_config
+from stigmax.algos import mappo, sac
 from stigmax.core import params as P
 from stigmax.core.env import MultiAgentEnv
 from stigmax.core.registry import make
 
 CONFIG_FILE = "config.yaml"
 CHECKPOINT_DIR = "checkpoints"
-SECTIONS = ("env", "env_config", "algo", "curriculum", "run")
+SECTIONS = ("env", "algorithm", "env_config", "algo", "curriculum", "run")
+VALUE_SECTIONS = ("env", "algorithm")  # top-level keys that take a plain value, not a mapping
+
+Trainer = mappo.MAPPO | sac.SAC
+TrainState = mappo.TrainState | sac.TrainState
+ALGORITHMS: dict[str, tuple[type, Any]] = {
+    "mappo": (mappo.MAPPO, mappo.make_config),
+    "sac": (sac.SAC, sac.make_config),
+}
+"""``algorithm`` name -> (trainer class, config builder from overrides)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,20 +79,29 @@ class RunConfig:
 # ------------------------------------------------------------------------------------------ config
 def default_config() -> dict[str, Any]:
     """The config every file is merged onto."""
-    return {"env": "foraging-v0", "env_config": {}, "algo": {}, "curriculum": None, "run": {}}
+    return {
+        "env": "foraging-v0",
+        "algorithm": "mappo",
+        "env_config": {},
+        "algo": {},
+        "curriculum": None,
+        "run": {},
+    }
 
 
 def apply_overrides(config: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
-    """Applies ``{"section.key": value}`` overrides (``env`` takes a plain value) to a config copy."""
+    """Applies ``{"section.key": value}`` overrides (``env``, ``algorithm`` take a plain value)."""
     out = copy.deepcopy(config)
     for dotted, value in overrides.items():
         section, _, key = dotted.partition(".")
         if section not in SECTIONS:
             raise ValueError(P.unknown_key_message("train config", section, SECTIONS))
-        if section == "env":
+        if section in VALUE_SECTIONS:
             if key:
-                raise ValueError(f"train config: 'env' takes a value, not keys; got '{dotted}'")
-            out["env"] = value
+                raise ValueError(
+                    f"train config: '{section}' takes a value, not keys; got '{dotted}'"
+                )
+            out[section] = value
             continue
         if not key:
             raise ValueError(
@@ -132,7 +154,7 @@ class Phase:
 
     name: str
     env: MultiAgentEnv
-    trainer: MAPPO
+    trainer: Trainer
 
 
 @dataclasses.dataclass
@@ -150,7 +172,7 @@ class Setup:
         return self.phases[-1].env
 
     @property
-    def trainer(self) -> MAPPO:
+    def trainer(self) -> Trainer:
         """The last phase's trainer (its actor is the trained policy's network)."""
         return self.phases[-1].trainer
 
@@ -165,6 +187,12 @@ def build(config: Mapping[str, Any]) -> Setup:
     env_id = config.get("env")
     if not isinstance(env_id, str):
         raise ValueError(f"train config: 'env' must be an env id string, got {env_id!r}")
+    algorithm = config.get("algorithm", "mappo")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(
+            f"train config: 'algorithm' = {algorithm!r} is not one of {', '.join(ALGORITHMS)}"
+        )
+    trainer_cls, make_config = ALGORITHMS[algorithm]
     env_config = dict(config.get("env_config") or {})
     algo_over = dict(config.get("algo") or {})
     algo = make_config(algo_over)
@@ -180,7 +208,7 @@ def build(config: Mapping[str, Any]) -> Setup:
             phase_algo = algo
             if first.num_envs:
                 phase_algo = make_config({**algo_over, "num_envs": first.num_envs})
-            trainer = MAPPO(env, phase_algo, part)
+            trainer = trainer_cls(env, phase_algo, part)
         except ValueError as err:
             if len(curriculum.stages) == 1:
                 raise
@@ -191,8 +219,10 @@ def build(config: Mapping[str, Any]) -> Setup:
         raise ValueError(
             f"curriculum: every phase must give the same observation shape, got {sorted(widths)}"
         )
+    _check_carry_shapes(phases)
     resolved = {
         "env": env_id,
+        "algorithm": algorithm,
         "env_config": env_config,
         "algo": dataclasses.asdict(algo),
         "curriculum": curriculum.to_dict(),
@@ -201,21 +231,42 @@ def build(config: Mapping[str, Any]) -> Setup:
     return Setup(resolved, phases, run, algo.total_env_steps)
 
 
-def transfer(old: TrainState, trainer: MAPPO) -> TrainState:
+def _check_carry_shapes(phases: list[Phase]) -> None:
+    """Every phase switch carries the learning state over, so its shapes must agree between phases.
+
+    Observation widths are checked above; what else can differ is the critic's input (a global
+    state that grows with the agent slots) and, for SAC, the replay buffer's rows.
+    """
+    if len(phases) < 2:
+        return
+    key = jax.random.PRNGKey(0)
+    shapes = []
+    for p in phases:
+        state = jax.eval_shape(p.trainer.init, key)
+        carried = {f: getattr(state, f) for f in p.trainer.CARRIED_FIELDS}
+        shapes.append(jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), carried))
+    for p, s in zip(phases[1:], shapes[1:], strict=True):
+        if s != shapes[0]:
+            raise ValueError(
+                f"curriculum: phase of stage '{p.name}' changes the shape of the learning state "
+                f"carried between phases ({', '.join(p.trainer.CARRIED_FIELDS)}); with a global "
+                "critic the state's width follows num_agents: use a local critic input, or keep "
+                "num_agents the same and vary the active agents (a traced param) instead"
+            )
+
+
+def transfer(old: TrainState, trainer: Trainer) -> TrainState:
     """The first state of a new phase: fresh envs and hidden states, the old phase's learning state.
 
-    Parameters, optimiser states, value-normaliser moments and the counters carry over; the
+    The trainer's ``CARRIED_FIELDS`` (parameters, optimiser states, value-normaliser moments; for SAC
+    also target critics, temperature and the replay buffer) and the counters carry over; the
     curriculum restarts at the phase's first stage. Deterministic in ``old`` (its key seeds the new
     environments), so a resumed run switches phases exactly as a straight one.
     """
     k_init, k_next = jax.random.split(old.key)
     fresh = jax.jit(trainer.init)(k_init)
     return fresh.replace(
-        actor_params=old.actor_params,
-        critic_params=old.critic_params,
-        actor_opt=old.actor_opt,
-        critic_opt=old.critic_opt,
-        value_stats=old.value_stats,
+        **{f: getattr(old, f) for f in trainer.CARRIED_FIELDS},
         key=k_next,
         update=old.update,
         env_steps=old.env_steps,
@@ -441,24 +492,21 @@ def load_policy(
 
     Args:
         run: the run directory written by :func:`train` / ``stigmax train``.
-        env: the env to act in (default: the run's env). Its observation width must match.
+        env: the env to act in (default: the run's env). Its observation width must match, or
+            the training width must be one of its ``observation_prefixes()`` (read as a prefix).
         step: checkpoint update to load (default: the latest).
         deterministic: greedy actions (default) or samples from the policy.
 
     Returns:
         A :class:`stigmax.policies.learned.LearnedPolicy`.
     """
-    from stigmax.policies.learned import LearnedPolicy
+    from stigmax.policies.learned import LearnedPolicy, observation_width_for
 
     setup, ts = load_run(run, step)
     env = setup.env if env is None else env
-    want = setup.env.observation_space().shape
-    if env.observation_space().shape != want:
-        raise ValueError(
-            f"policy from {run} expects observations of shape {want}, but {env.env_id} gives "
-            f"{env.observation_space().shape}"
-        )
-    return LearnedPolicy(env, setup.trainer.actor, ts.actor_params, deterministic)
+    want = int(setup.env.observation_space().shape[-1])
+    width = observation_width_for(env, want, f"policy from {run}")
+    return LearnedPolicy(env, setup.trainer.actor, ts.actor_params, deterministic, width)
 
 
 def is_run_dir(path: str | Path) -> bool:

@@ -98,7 +98,7 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
 
     from stigmax.core.registry import make
     from stigmax.policies import make_policy
-    from stigmax.policies.learned import LearnedPolicy
+    from stigmax.policies.learned import LearnedPolicy, observation_width_for
     from stigmax.rollout import make_evaluate
     from stigmax.train import is_run_dir
 
@@ -114,20 +114,23 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
         run_dir = cell.policy
     if run_dir is not None:
         setup, ts = _load_run(run_dir)
-        want = setup.env.observation_space().shape[-1]
-        if env.observation_space().shape[-1] != want:
-            raise ValueError(
-                f"policy {cell.policy!r} expects {want} observation features; the cell's env "
-                f"gives {env.observation_space().shape[-1]}"
-            )
+        want = int(setup.env.observation_space().shape[-1])
+        width = observation_width_for(env, want, f"policy {cell.policy!r}")
         actor = setup.trainer.actor
         # Keyed by the actor's architecture (its repr lists every field), not the training:
         # policies trained differently but shaped alike share one program.
-        ckey = ("learned", repr(actor), env.config, cell.episodes, horizon)
+        ckey = ("learned", repr(actor), env.config, width, cell.episodes, horizon)
         if ckey not in _EVALUATORS:
 
-            def run(actor_params: Any, k: Any, p: Any, env: Any = env, actor: Any = actor) -> Any:
-                policy = LearnedPolicy(env, actor, actor_params, deterministic=True)
+            def run(
+                actor_params: Any,
+                k: Any,
+                p: Any,
+                env: Any = env,
+                actor: Any = actor,
+                w: int | None = width,
+            ) -> Any:
+                policy = LearnedPolicy(env, actor, actor_params, deterministic=True, obs_width=w)
                 return make_evaluate(env, policy, cell.episodes, horizon)(k, p)
 
             _EVALUATORS[ckey] = jax.jit(run)

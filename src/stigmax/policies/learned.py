@@ -43,15 +43,39 @@ def env_actions(space: Space, actions: Array) -> Array:
     return actions
 
 
+def observation_width_for(env: MultiAgentEnv, trained_width: int, owner: str) -> int | None:
+    """How a policy trained on ``trained_width`` features reads ``env``'s observations.
+
+    Returns None when the widths are equal (the whole observation), ``trained_width`` when it is one
+    of ``env.observation_prefixes()`` (the policy reads that prefix).
+
+    Raises:
+        ValueError: naming ``owner`` (the policy), both widths and the prefixes the env allows.
+    """
+    have = int(env.observation_space().shape[-1])
+    if have == trained_width:
+        return None
+    prefixes = env.observation_prefixes()
+    if trained_width in prefixes:
+        return trained_width
+    raise ValueError(
+        f"{owner} expects observations of {trained_width} features, but {env.env_id} gives {have} "
+        f"(widths it can serve: {', '.join(map(str, prefixes))})"
+    )
+
+
 class LearnedPolicy(Policy):
     """A shared actor, applied to every agent's local observation.
 
     Args:
-        env: the environment the policy acts in (observation width must match the actor's input).
+        env: the environment the policy acts in (observation width must match the actor's input,
+            or be served as a prefix: see ``obs_width``).
         actor: the flax actor module (the :class:`stigmax.nets.Actor` call convention).
         params: its trained parameters.
         deterministic: act greedily (the mode of each sub-action; a Gaussian's mean) instead of
             sampling. Box actions are clipped to the space's bounds either way.
+        obs_width: read only ``obs[..., :obs_width]`` (from :func:`observation_width_for`); None
+            reads the whole observation.
     """
 
     name = "learned"
@@ -62,11 +86,13 @@ class LearnedPolicy(Policy):
         actor: nn.Module,
         params: Any,
         deterministic: bool = True,
+        obs_width: int | None = None,
     ):
         super().__init__(env)
         self.actor = actor
         self.params = params
         self.deterministic = deterministic
+        self.obs_width = obs_width
         self._space = env.action_space()
 
     def init_carry(self, num_agents: int) -> Array:
@@ -75,6 +101,8 @@ class LearnedPolicy(Policy):
     def act(self, key: Array, obs: Array, carry: Array) -> tuple[Array, Array]:
         # Episode starts are handled by reset_carry (the rollout's convention), so no reset here.
         no_reset = jnp.zeros((obs.shape[0],), bool)
+        if self.obs_width is not None:
+            obs = obs[..., : self.obs_width]
         carry, dist = self.actor.apply(self.params, carry, obs, no_reset, method="step")
         actions = dist.mode() if self.deterministic else dist.sample(key)
         return env_actions(self._space, actions), carry
