@@ -86,12 +86,14 @@ def _training_lines(exp: Experiment, root: Path) -> list[str]:
 
     if not exp.training:
         return []
+    eval_key = exp.training_report.eval_metric
     lines = [
-        "| training | config | overrides | seeds | env steps | agent steps | minutes (mean) | final greedy eval food |",
+        "| training | config | overrides | seeds | env steps | agent steps | minutes (mean) | "
+        f"final greedy `{eval_key}` |",
         "|---|---|---|---|---:|---:|---:|---:|",
     ]
     for t in exp.training.values():
-        steps, agent_steps, minutes, food = [], [], [], []
+        steps, agent_steps, minutes, final = [], [], [], []
         for s in t.seeds:
             path = t.run_dir(root, s) / "metrics.jsonl"
             if not path.is_file():
@@ -107,9 +109,9 @@ def _training_lines(exp: Experiment, root: Path) -> list[str]:
                 )
             )
             minutes.append(sum(r["seconds"] for r in train) / 60)
-            evals = [r["eval/food_delivered"] for r in records if "eval/food_delivered" in r]
+            evals = [r[eval_key] for r in records if eval_key in r]
             if evals:
-                food.append(evals[-1])
+                final.append(evals[-1])
         sets = ", ".join(f"`{k}={v}`" for k, v in t.set.items()) or "—"
         cols = [
             t.name,
@@ -119,9 +121,59 @@ def _training_lines(exp: Experiment, root: Path) -> list[str]:
             _fmt(float(np.mean(steps))) if steps else "—",
             _fmt(float(np.mean(agent_steps))) if agent_steps else "—",
             f"{np.mean(minutes):.1f}" if minutes else "—",
-            ", ".join(f"{x:.1f}" for x in food) if food else "—",
+            ", ".join(_fmt(x) for x in final) if final else "—",
         ]
         lines.append("| " + " | ".join(cols) + " |")
+    return lines
+
+
+def stability_rows(exp: Experiment, root: Path) -> list[dict[str, Any]]:
+    """One row per training seed: the section-6.3.2 stability figures of its training curve."""
+    from stigmax.experiments.stability import stability_summary
+    from stigmax.runlog import MetricsLog
+
+    key = exp.training_report.stability_metric
+    rows: list[dict[str, Any]] = []
+    if key is None:
+        return rows
+    for t in exp.training.values():
+        for s in t.seeds:
+            path = t.run_dir(root, s) / "metrics.jsonl"
+            if not path.is_file():
+                continue
+            points = [r for r in MetricsLog.read(path) if key in r and "env_steps" in r]
+            if not points:
+                continue
+            summary = stability_summary(
+                [r[key] for r in points],
+                [r["env_steps"] for r in points],
+                exp.training_report.drop_threshold,
+            )
+            rows.append({"training": t.name, "seed": s, **summary})
+    return rows
+
+
+def _stability_lines(exp: Experiment, rows: list[dict[str, Any]]) -> list[str]:
+    if not rows:
+        return []
+    pct = round(100 * exp.training_report.drop_threshold)
+    lines = [
+        f"Training stability (section 6.3.2) of `{exp.training_report.stability_metric}` per logged "
+        f"chunk: a drop is a fall of {pct} % or more below the previous point; recovery is the env "
+        "steps until the pre-drop value is reached again (unrecovered drops counted apart).",
+        "",
+        "| training | seed | points | reward std | drops | unrecovered | mean recovery (env steps) "
+        "| mean drop | final mean (last 10 %) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        drop = r["mean_drop_magnitude"]
+        lines.append(
+            f"| {r['training']} | {r['seed']} | {r['points']} | {_fmt(r['reward_std'])} | "
+            f"{r['drops']} | {r['unrecovered']} | {_fmt(r['mean_recovery_steps'])} | "
+            f"{'n/a' if not np.isfinite(drop) else f'{100 * drop:.0f} %'} | "
+            f"{_fmt(r['final_mean'])} |"
+        )
     return lines
 
 
@@ -225,6 +277,10 @@ def write_report(exp: Experiment, root: Path, table: Any) -> Path:
     training = _training_lines(exp, root)
     if training:
         head += ["### Trained policies", "", *training, ""]
+    stability = stability_rows(exp, root)
+    if stability:
+        head += [*_stability_lines(exp, stability), ""]
+        all_results["training_stability"] = stability
     atomic_write_text(root / ANALYSIS_FILE, json.dumps(all_results, indent=2, default=float))
     path = root / REPORT_FILE
     atomic_write_text(path, "\n".join(head + sections) + "\n")

@@ -56,7 +56,8 @@ from stigmax.core import params as P
 #: Factor names that stand for an env key (anything else must be an env key or have dict levels).
 ALIASES = {"swarm_size": "num_agents", "pheromone": "pheromone_enabled"}
 TOP_KEYS = ("name", "description", "source", "env", "env_config", "seed", "episodes", "alpha")
-TOP_KEYS += ("training", "quick", "studies")
+TOP_KEYS += ("training", "training_report", "quick", "studies")
+TRAINING_REPORT_KEYS = ("eval_metric", "stability_metric", "drop_threshold")
 TRAINING_KEYS = ("config", "set", "seeds", "factors", "description")
 STUDY_KEYS = ("name", "title", "question", "finding", "factors", "fixed", "metrics", "analyses")
 STUDY_KEYS += ("figures", "episodes", "notes")
@@ -74,6 +75,21 @@ def level_label(value: Any) -> str:
     if isinstance(value, (float, np.floating)) and float(value).is_integer():
         return str(int(value))  # a table column with gaps turns swarm sizes into floats
     return str(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingReport:
+    """What the report's table of trained policies shows (top-level ``training_report``).
+
+    ``eval_metric``: the metrics.jsonl key whose last value is the final greedy evaluation;
+    ``stability_metric``: a key whose series gets the training-stability figures of
+    :mod:`stigmax.experiments.stability` (None: no stability table), drops counted at
+    ``drop_threshold``.
+    """
+
+    eval_metric: str = "eval/food_delivered"
+    stability_metric: str | None = None
+    drop_threshold: float = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +182,7 @@ class Experiment:
     studies: tuple[Study, ...]
     raw: dict[str, Any]
     quick: bool = False
+    training_report: TrainingReport = dataclasses.field(default_factory=lambda: TrainingReport())
 
     # -------------------------------------------------------------------------------- expansion
     def study_cells(self) -> list[StudyCell]:
@@ -403,6 +420,19 @@ def parse(
                 for k, v in _require(t.get("factors") or {}, f"{where}.factors").items()
             },
         )
+    tr = dict(_require(raw.get("training_report") or {}, "training_report"))
+    _check_keys(tr, TRAINING_REPORT_KEYS, "training_report")
+    threshold = float(tr.get("drop_threshold", 0.1))
+    if not 0 < threshold < 1:
+        raise ValueError(
+            f"training_report.drop_threshold must lie in (0, 1), got {tr['drop_threshold']!r}"
+        )
+    stability = tr.get("stability_metric")
+    training_report = TrainingReport(
+        str(tr.get("eval_metric", "eval/food_delivered")),
+        None if stability is None else str(stability),
+        threshold,
+    )
     registered = set(list_policies())
     for tname in training:
         if tname in registered:
@@ -467,6 +497,7 @@ def parse(
         studies=tuple(studies),
         raw=raw,
         quick=quick,
+        training_report=training_report,
     )
     checked: set[str] = set()
     for sc in exp.study_cells():
