@@ -313,35 +313,26 @@ def test_cli_experiment_rejects_a_bad_file(
     assert main(["experiment", str(tmp_path / "missing.yaml")]) == 2
 
 
-@pytest.mark.slow
-def test_the_foraging_study_quick_on_a_tiny_budget(tmp_path: Path) -> None:
-    """The real experiment file, --quick, with every training cut to one or two updates."""
-    from stigmax.cli import main
+@pytest.mark.parametrize(
+    "name", sorted(p.name for p in (ROOT / "configs/experiments").glob("*.yaml"))
+)
+def test_every_experiment_file_parses_in_full_and_quick(name: str) -> None:
+    """Every shipped experiment file validates (each cell's env is built), in full and --quick.
 
-    argv = [
-        "experiment",
-        str(ROOT / "configs/experiments/stigmergic_foraging.yaml"),
-        "--quick",
-        "--out",
-        str(tmp_path),
-        "--set", "episodes=2",
-        "--set", "env_config.max_steps=30",
-        "--set", "train.algo.total_env_steps=2560",
-        "--set", "train.run.eval_episodes=1",
-        "--set", "train.run.log_every=1",
-    ]  # fmt: skip
-    assert main(argv) == 0
-    exp = load(ROOT / "configs/experiments/stigmergic_foraging.yaml", quick=True)
-    table = pd.read_csv(tmp_path / "results.csv")
-    assert sorted(table.study.unique()) == sorted(s.name for s in exp.studies)
-    report = (tmp_path / "report.md").read_text()
-    assert report.count("**Verdict:") == 7
-    assert "### Trained policies" in report
-    assert len(list((tmp_path / "figures").glob("*.png"))) == sum(
-        len(s.figures) for s in exp.studies
-    )
-    for name in exp.training:
-        assert (tmp_path / "train" / name / "seed0" / "checkpoints").is_dir()
+    Running them end to end on a tiny budget is ``benchmarks/check_experiment_files.py`` (minutes
+    per file: a compile per training and per static env config), not part of the suite.
+    """
+    path = ROOT / "configs/experiments" / name
+    full, quick = load(path), load(path, quick=True)
+    assert full.studies and quick.studies
+    assert len(quick.study_cells()) <= len(full.study_cells())
+    for exp in (full, quick):
+        for t in exp.training.values():
+            assert Path(t.config).is_file(), t.config
+        for study in exp.studies:
+            assert study.metrics, f"{name}: study {study.name} lists no metrics"
+            for a in study.analyses:
+                assert a["metric"] in study.metrics, (name, study.name, a["metric"])
 
 
 def test_select_takes_level_lists_and_keeps_untrained_rows_for_train_seed() -> None:
