@@ -18,6 +18,7 @@ import pytest
 from flax import struct
 
 import stigmax
+from fast_jit import fast_jit
 from stigmax.core import params as P
 from stigmax.core.env import EnvState, MultiAgentEnv
 from stigmax.core.spaces import Box, Discrete
@@ -49,36 +50,13 @@ EXTRA = {
         "max_rect_obstacles": 1,
         "num_rect_obstacles": 1,
     },
+    # A 12 x 12 grid keeps the maps, the SPF correlation and their compiles small.
+    "search-track-v0": {"grid_size": 12},
 }
 B = 3  # batch size for vmap / step_batch
 T_MAX = 320  # longest rollout
-# Compile time is the cost here, not run time: light XLA optimisation roughly quarters it on CPU.
-FAST = {
-    "xla_backend_optimization_level": 0,
-    "xla_llvm_disable_expensive_passes": True,
-    "xla_cpu_use_fusion_emitters": False,
-}
 
 pytestmark = pytest.mark.xdist_group("env_api")  # share the compiled envs under --dist loadgroup
-
-
-def _supported_options() -> dict[str, Any]:
-    """The FAST options this jaxlib accepts (unknown ones make compilation fail)."""
-    ok = {}
-    for name, value in FAST.items():
-        try:
-            jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(1.0).compile()
-        except Exception:
-            continue
-        ok[name] = value
-    return ok
-
-
-FAST = _supported_options()
-
-
-def fast_jit(fn):
-    return jax.jit(fn, compiler_options=FAST)
 
 
 def keys(seed: int, num: int) -> np.ndarray:

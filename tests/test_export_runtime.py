@@ -17,6 +17,7 @@ pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
 import stigmax
+from robot_stubs import SerialStub
 from stigmax import export as X
 from stigmax.core import field, kinematics
 from stigmax.core.sensors import raycast_obstacles, raycast_walls
@@ -457,21 +458,6 @@ def test_odometry_integrates_encoder_ticks() -> None:
 
 
 # ------------------------------------------------------------------------------------------ runtime
-class FakeLink:
-    """A SerialLink stand-in: hands out queued frames, records the commands."""
-
-    def __init__(self, frames: list[list[dict[str, Any]]]) -> None:
-        self.frames = frames
-        self.commands: list[tuple[float, float]] = []
-
-    def poll(self) -> list[dict[str, Any]]:
-        return self.frames.pop(0) if self.frames else []
-
-    def send_command(self, left: float, right: float) -> bool:
-        self.commands.append((left, right))
-        return True
-
-
 class FakeMission:
     def __init__(self, patch: Any) -> None:
         self._patch = patch
@@ -512,7 +498,7 @@ def test_runtime_step_reads_link_and_mission_and_commands_wheels() -> None:
     grid[28:37, 28:37] = 2.0
     mp = R.PheromonePatch.from_grid(grid, 1.0, 1.0, params.cell_size, 4)
     msg = Patch(tick=7, x0=mp.x0, y0=mp.y0, size=9, values=mp.values.ravel().tolist())
-    link = FakeLink([[hello, state0], [], [state1]])
+    link = SerialStub([[hello, state0], [], [state1]])
     mission = FakeMission(msg)
     runtime = R.RobotRuntime(
         R.RulesPolicy(seed=0),
@@ -559,7 +545,7 @@ def test_runtime_step_reads_link_and_mission_and_commands_wheels() -> None:
 
 
 def test_runtime_without_telemetry_stops_the_wheels() -> None:
-    link = FakeLink([])
+    link = SerialStub([])
     runtime = R.RobotRuntime(R.RulesPolicy(), R.ObservationBuilder(), link)
     result = runtime.step()
     assert not result.acted and link.commands == [(0.0, 0.0)]

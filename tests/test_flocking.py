@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import stigmax
+from fast_jit import FAST
 from stigmax.core import arena
 from stigmax.render.frames import render_frame
 from stigmax.scenarios import flocking as F
@@ -35,25 +36,6 @@ ENV = stigmax.make(
 )
 EXT = stigmax.make("flocking-v0", num_agents=N, arena_size=SIZE, extended_obs=True)
 
-_FAST = {
-    "xla_backend_optimization_level": 0,
-    "xla_llvm_disable_expensive_passes": True,
-    "xla_cpu_use_fusion_emitters": False,
-}
-
-
-def _supported(options: dict) -> dict:
-    ok = {}
-    for name, value in options.items():
-        try:
-            jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(1.0).compile()
-        except Exception:
-            continue
-        ok[name] = value
-    return ok
-
-
-FAST = _supported(_FAST)
 RESET = jax.jit(ENV.reset, compiler_options=FAST)
 STEP = jax.jit(ENV._masked_step, compiler_options=FAST)  # no auto-reset: the step's own outputs
 OBSERVE_EXT = jax.jit(lambda s, p: EXT._observe(s, s.sensed, p)[0], compiler_options=FAST)

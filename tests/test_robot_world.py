@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from robot_stubs import SerialStub
 from stigmax.mission.messages import Welcome
 from stigmax.mission.server import MissionConfig
 from stigmax.robot.cli import main_robot
@@ -433,21 +434,6 @@ def state(hold: bool | None, enc: tuple[int, int] = (0, 0)) -> dict[str, Any]:
     if hold is not None:
         frame["hold"] = hold
     return frame
-
-
-class SerialStub:
-    """A SerialLink stand-in without a gripper command: hands out frames, records wheels."""
-
-    def __init__(self, frames: list[list[dict[str, Any]]]) -> None:
-        self.frames = frames
-        self.commands: list[tuple[float, float]] = []
-
-    def poll(self) -> list[dict[str, Any]]:
-        return self.frames.pop(0) if self.frames else []
-
-    def send_command(self, left: float, right: float) -> bool:
-        self.commands.append((left, right))
-        return True
 
 
 class GripLink(SerialStub):
