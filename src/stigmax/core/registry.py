@@ -30,7 +30,11 @@ _REGISTRY: dict[str, EnvSpec] = {}
 
 # Modules that register scenarios when imported; ``make`` imports them lazily so ``import stigmax``
 # stays light and free of side effects beyond filling this table.
-_SCENARIO_MODULES = ("stigmax.scenarios.foraging", "stigmax.scenarios.flocking")
+_SCENARIO_MODULES = (
+    "stigmax.scenarios.foraging",
+    "stigmax.scenarios.flocking",
+    "stigmax.scenarios.search_track",
+)
 
 
 def register(env_id: str, entry_point: Callable[..., MultiAgentEnv], description: str = "") -> None:
