@@ -604,3 +604,10 @@ def test_runtime_drives_the_simulated_esp32_over_the_serial_link() -> None:
     sx, sy, sh = sim.pose
     assert math.hypot(sx - 1.0, sy - 1.0) > 0.2  # it drove
     assert math.hypot(x - sx, y - sy) < 0.005 and abs(R._wrap(h - sh)) < 0.01
+
+
+def test_convolutional_actors_are_refused_before_anything_is_built() -> None:
+    cnn = Actor(num_actions=(5,), encoder="cnn", obs_shape=(2, 4, 4), hidden=8)
+    with pytest.raises(X.ExportError, match="convolutional policies are not exportable yet"):
+        X.actor_spec(cnn, 32)
+    assert X.actor_spec(Actor(num_actions=(5,), hidden=8), 32).obs_dim == 32

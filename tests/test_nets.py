@@ -8,12 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import stigmax
+from stigmax.algos.mappo import MAPPO, UPDATE_METRICS, default_networks, make_config
 from stigmax.nets import (
     LOG_STD_MAX,
     LOG_STD_MIN,
     MLP,
     Actor,
     CategoricalHead,
+    ConvEncoder,
     DiagGaussian,
     FeedForwardActor,
     FeedForwardCritic,
@@ -24,6 +27,7 @@ from stigmax.nets import (
     ResetGRU,
     ValueHead,
 )
+from toy_envs import CueEnv
 
 T, B, F, H = 5, 3, 4, 8
 NVEC = (3, 2, 4)
@@ -297,3 +301,182 @@ def test_continuous_actor_shapes_step_and_gradients():
         Actor(NVEC, continuous_dim=2).init(jax.random.PRNGKey(0), jnp.zeros((B, 64)), obs, resets)
     with pytest.raises(ValueError, match="needs num_actions"):
         Actor().init(jax.random.PRNGKey(0), jnp.zeros((B, 64)), obs, resets)
+
+
+# ------------------------------------------------------------------------------------------ CNN
+CHW = (2, 5, 6)  # odd, non-square grid: catches H/W swaps and exercises SAME pooling's round-up
+
+
+def _np_conv_same(x: np.ndarray, kernel: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """3x3 SAME cross-correlation, NHWC, the way flax's ``nn.Conv`` computes it."""
+    n, h, w, _ = x.shape
+    pad = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    out = np.zeros((n, h, w, kernel.shape[-1]))
+    for dy in range(3):
+        for dx in range(3):
+            out += np.einsum("nhwc,cf->nhwf", pad[:, dy : dy + h, dx : dx + w], kernel[dy, dx])
+    return out + bias
+
+
+def _np_max_pool_same(x: np.ndarray) -> np.ndarray:
+    """2x2 stride-2 SAME max-pool: odd sizes are padded at the end with -inf (XLA's SAME split)."""
+    n, h, w, c = x.shape
+    ho, wo = -(-h // 2), -(-w // 2)
+    pad = np.full((n, 2 * ho, 2 * wo, c), -np.inf)
+    pad[:, :h, :w] = x
+    return pad.reshape(n, ho, 2, wo, 2, c).max(axis=(2, 4))
+
+
+def _np_encoder(
+    params: dict, flat: np.ndarray, chw: tuple[int, int, int], stages: int
+) -> np.ndarray:
+    """NumPy forward of a :class:`ConvEncoder` without LayerNorm: the layout reference."""
+    c, h, w = chw
+    y = flat.reshape(-1, c, h, w).transpose(0, 2, 3, 1)
+    for i in range(stages):
+        p = params[f"conv_{i}"]
+        y = np.maximum(_np_max_pool_same(_np_conv_same(y, np.asarray(p["kernel"]), p["bias"])), 0)
+    y = y.reshape(y.shape[0], -1)
+    for name in sorted(params["mlp"]):
+        p = params["mlp"][name]
+        y = np.maximum(y @ np.asarray(p["kernel"]) + np.asarray(p["bias"]), 0)
+    return y
+
+
+def test_conv_encoder_matches_numpy_reference_under_leading_axes():
+    enc = ConvEncoder(CHW, channels=(3, 4), hidden=(7, 5), layer_norm=False)
+    x = jax.random.uniform(jax.random.PRNGKey(20), (T, B, int(np.prod(CHW))))
+    params = enc.init(jax.random.PRNGKey(21), x)["params"]
+    # 5x6 → pooled 3x3 → 2x2, so the flatten order of a 2x2x4 map reaches the first Dense layer.
+    assert params["mlp"]["dense_0"]["kernel"].shape == (2 * 2 * 4, 7)
+    params = jax.tree_util.tree_map(  # non-zero biases, so a misplaced bias would show
+        lambda p: p + 0.1 * jax.random.normal(jax.random.PRNGKey(22), p.shape), params
+    )
+    out = enc.apply({"params": params}, x)
+    assert out.shape == (T, B, 5)
+    ref = _np_encoder(params, np.asarray(x).reshape(T * B, -1), CHW, 2).reshape(T, B, 5)
+    np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_cnn_actor_pixel_reaches_its_own_channel_and_neighbourhood():
+    """Flat index ``c*H*W + y*W + x`` is pixel (y, x) of channel c: the first conv sees it only in
+    its 3x3 neighbourhood, only through the kernel's input-channel c, and the policy changes."""
+    c, h, w = CHW
+    actor = FeedForwardActor(NVEC, hidden=H, encoder="cnn", obs_shape=CHW, cnn_channels=(3, 4, 4))
+    obs = jax.random.uniform(jax.random.PRNGKey(23), (1, 1, c * h * w))
+    resets = jnp.zeros((1, 1), bool)
+    carry = actor.initialize_carry(1)
+    params = actor.init(jax.random.PRNGKey(24), carry, obs, resets)
+    ch, py, px = 1, 3, 4
+    poked = obs.at[0, 0, ch * h * w + py * w + px].add(1.0)
+
+    def conv0(o):
+        (_, dist), state = actor.apply(
+            params, carry, o, resets, capture_intermediates=True, mutable=["intermediates"]
+        )
+        inter = state["intermediates"]["trunk"]["torso"]["conv_0"]["__call__"][0]
+        return dist, np.asarray(inter)[0]  # (H, W, 3)
+
+    d0, a0 = conv0(obs)
+    d1, a1 = conv0(poked)
+    diff = np.abs(a1 - a0).max(axis=-1)  # (H, W)
+    near = np.zeros((h, w), bool)
+    near[py - 1 : py + 2, px - 1 : px + 2] = True
+    assert np.all(diff[near] > 0) and np.all(diff[~near] == 0)
+    kernel = np.asarray(params["params"]["trunk"]["torso"]["conv_0"]["kernel"])  # (3, 3, C, F)
+    # The centre output moves by exactly the kernel's centre tap of input channel `ch`.
+    np.testing.assert_allclose(a1[py, px] - a0[py, px], kernel[1, 1, ch], rtol=1e-4, atol=1e-5)
+    assert not np.allclose(d0.logits, d1.logits)
+
+
+def test_cnn_actor_critic_shapes_step_and_gradients():
+    f = int(np.prod(CHW))
+    obs = jax.random.uniform(jax.random.PRNGKey(25), (T, B, f))
+    resets = jnp.zeros((T, B), bool).at[2].set(True)
+    key = jax.random.PRNGKey(26)
+    actor = RecurrentActor(NVEC, hidden=H, encoder="cnn", obs_shape=CHW, cnn_channels=(4, 4, 4))
+    critic = RecurrentCritic(hidden=H, encoder="cnn", obs_shape=CHW, cnn_channels=(4, 4, 4))
+    a_carry, c_carry = actor.initialize_carry(B), critic.initialize_carry(B)
+    assert a_carry.shape == (B, H)
+    a_params = actor.init(key, a_carry, obs, resets)
+    c_params = critic.init(key, c_carry, obs, resets)
+    new_carry, dist = actor.apply(a_params, a_carry, obs, resets)
+    assert new_carry.shape == (B, H) and dist.logits.shape == (T, B, 3, 4)
+    _, d0 = actor.apply(a_params, a_carry, obs[0], resets[0], method="step")
+    np.testing.assert_allclose(d0.logits, dist.logits[0], atol=1e-5)
+    _, values = critic.apply(c_params, c_carry, obs, resets)
+    assert values.shape == (T, B)
+    assert "rnn" in a_params["params"]["trunk"] and "conv_2" in a_params["params"]["trunk"]["torso"]
+
+    def loss(ap, cp):
+        _, d = actor.apply(ap, a_carry, obs, resets)
+        _, v = critic.apply(cp, c_carry, obs, resets)
+        return d.log_prob(jnp.zeros((T, B, 3), jnp.int32)).sum() + jnp.square(v).sum()
+
+    ga, gc = jax.grad(loss, argnums=(0, 1))(a_params, c_params)
+    for grads in (ga, gc):
+        leaves = jax.tree_util.tree_leaves(grads)
+        assert all(np.all(np.isfinite(g)) for g in leaves)
+        for i in range(3):
+            assert np.abs(grads["params"]["trunk"]["torso"][f"conv_{i}"]["kernel"]).sum() > 0
+
+
+def test_cnn_invalid_configuration_errors():
+    x = jnp.zeros((1, 1, int(np.prod(CHW))))
+    carry, resets = jnp.zeros((1, 0)), jnp.zeros((1, 1), bool)
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="unknown encoder 'rnn'; allowed: mlp, cnn"):
+        FeedForwardActor(NVEC, encoder="rnn").init(key, carry, x, resets)
+    with pytest.raises(ValueError, match="'obs_shape' = \\(\\) must be \\(C, H, W\\)"):
+        FeedForwardActor(NVEC, encoder="cnn").init(key, carry, x, resets)
+    with pytest.raises(ValueError, match="input has 60 features but obs_shape \\(2, 5, 5\\)"):
+        FeedForwardCritic(encoder="cnn", obs_shape=(2, 5, 5)).init(key, carry, x, resets)
+    with pytest.raises(ValueError, match="'channels' = \\(\\) must be one or more"):
+        FeedForwardCritic(encoder="cnn", obs_shape=CHW, cnn_channels=()).init(key, carry, x, resets)
+
+
+def test_mappo_cnn_config_and_env_checks():
+    with pytest.raises(ValueError, match="mappo: 'cnn_channels' = '16,x' is not allowed"):
+        make_config({"cnn_channels": "16,x"})
+    with pytest.raises(ValueError, match="mappo: 'encoder'"):
+        make_config({"encoder": "rnn"})
+    assert make_config({"cnn_channels": [8, 4]}).cnn_channels == "8,4"
+    with pytest.raises(ValueError, match=r"needs env\.obs_shape_chw .*cuetest-v0"):
+        default_networks(CueEnv(), make_config({"encoder": "cnn"}))
+    env = stigmax.make("search-track-v0", grid_size=8, num_agents=2)
+    actor, critic = default_networks(env, make_config({"encoder": "cnn", "cnn_channels": "8,8"}))
+    assert actor.obs_shape == env.obs_shape_chw and critic.obs_shape == env.state_shape_chw
+    assert actor.cnn_channels == (8, 8) and critic.encoder == "cnn"
+    _, local = default_networks(env, make_config({"encoder": "cnn", "critic": "local"}))
+    assert local.obs_shape == env.obs_shape_chw
+    mlp_actor, mlp_critic = default_networks(env, make_config({}))
+    assert mlp_actor.encoder == "mlp" and mlp_critic.encoder == "mlp"
+
+
+def test_tiny_cnn_ippo_update_on_search_track_is_finite():
+    env = stigmax.make("search-track-v0", grid_size=8, num_agents=2)
+    cfg = make_config(
+        dict(
+            encoder="cnn",
+            cnn_channels="4,8,8",
+            critic="local",
+            recurrent=False,
+            hidden=16,
+            num_envs=2,
+            rollout_len=8,
+            chunk_len=8,
+            epochs=1,
+            layer_norm=False,
+            total_env_steps=16,
+            shard=False,
+        )
+    )
+    trainer = MAPPO(env, cfg)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    ts, metrics = jax.jit(trainer.update)(ts)
+    assert int(ts.update) == 1
+    # `episode/*` means are NaN when no episode ended in the 8 steps; the update's own must be finite.
+    assert int(metrics["episodes"]) == 0 or np.isfinite(metrics["episode/return"])
+    for name in UPDATE_METRICS:
+        assert np.all(np.isfinite(np.asarray(metrics[name]))), name
+    assert float(metrics["grad_norm_actor"]) > 0 and float(metrics["grad_norm_critic"]) > 0

@@ -148,7 +148,8 @@ def actor_spec(actor: Any, obs_dim: int) -> ActorSpec:
     """The :class:`ActorSpec` of a flax :class:`stigmax.nets.Actor` for observations of ``obs_dim``.
 
     Raises:
-        ExportError: for a continuous-action (Gaussian-head) actor. The graph, its ``logits`` output,
+        ExportError: for a convolutional actor (``encoder='cnn'``, not built by the graph writer),
+            or a continuous-action (Gaussian-head) actor. The graph, its ``logits`` output,
             the greedy-action check and the robot runtime all assume categorical sub-actions; a Box
             policy is refused here, before anything is built or written, rather than failing later.
     """
@@ -157,6 +158,11 @@ def actor_spec(actor: Any, obs_dim: int) -> ActorSpec:
             "continuous-action policies are not exportable yet: this run's actor has a Gaussian "
             f"head over {actor.continuous_dim} action dimensions; ONNX export supports "
             "(Multi)Discrete actors only"
+        )
+    if getattr(actor, "encoder", "mlp") != "mlp":
+        raise ExportError(
+            f"convolutional policies are not exportable yet: this run's actor uses encoder "
+            f"{actor.encoder!r}; ONNX export builds MLP (+ GRU) actors only"
         )
     return ActorSpec(
         obs_dim=int(obs_dim),

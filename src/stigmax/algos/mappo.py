@@ -78,7 +78,16 @@ from stigmax.algos.ppo_core import (
 from stigmax.core import params as P
 from stigmax.core.env import MultiAgentEnv, next_global_state
 from stigmax.core.spaces import Box, Discrete, MultiDiscrete
-from stigmax.nets import LOG_STD_INIT, LOG_STD_MAX, LOG_STD_MIN, Actor, Critic, DiagGaussian
+from stigmax.nets import (
+    DEFAULT_CNN_CHANNELS,
+    ENCODERS,
+    LOG_STD_INIT,
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    Actor,
+    Critic,
+    DiagGaussian,
+)
 from stigmax.policies.learned import env_actions
 
 Array = jax.Array
@@ -135,6 +144,18 @@ class MAPPOConfig:
     critic: str = P.param(
         "centralized", choices=("centralized", "local"), doc="centralized = MAPPO, local = IPPO."
     )
+    encoder: str = P.param(
+        "mlp",
+        choices=ENCODERS,
+        doc="Trunk encoder of actor and critic: mlp, or cnn = three conv + max-pool + ReLU stages "
+        "then mlp_layers Dense blocks of width hidden (grid envs with obs_shape_chw / "
+        "state_shape_chw, e.g. search-track-v0).",
+    )
+    cnn_channels: str = P.param(
+        ",".join(str(c) for c in DEFAULT_CNN_CHANNELS),
+        doc="encoder=cnn only: output channels of each convolution stage, comma-separated (or a "
+        "list).",
+    )
     log_std_init: float = P.param(
         LOG_STD_INIT,
         lo=LOG_STD_MIN,
@@ -147,7 +168,12 @@ class MAPPOConfig:
 
 def make_config(overrides: Mapping[str, Any] | None = None) -> MAPPOConfig:
     """A validated :class:`MAPPOConfig`; unknown keys and bad values raise naming the field."""
-    cfg = P.apply(MAPPOConfig(), dict(overrides or {}), "mappo")
+    overrides = dict(overrides or {})
+    if isinstance(overrides.get("cnn_channels"), (list, tuple)):
+        overrides["cnn_channels"] = ",".join(str(c) for c in overrides["cnn_channels"])
+    cfg = P.apply(MAPPOConfig(), overrides, "mappo")
+    channels = P.parse_widths(cfg.cnn_channels, "mappo", field="cnn_channels")
+    cfg = dataclasses.replace(cfg, cnn_channels=",".join(str(c) for c in channels))
     if cfg.rollout_len % cfg.chunk_len != 0:
         raise ValueError(
             f"mappo: 'rollout_len' = {cfg.rollout_len} must be a multiple of 'chunk_len' = "
@@ -259,23 +285,52 @@ def _check_action_space(env: MultiAgentEnv) -> None:
 def default_networks(env: MultiAgentEnv, config: MAPPOConfig) -> tuple[nn.Module, nn.Module]:
     """The reference networks: MLP → GRU → head for actor and critic (feed-forward if configured).
 
+    With ``encoder='cnn'`` the MLP becomes a :class:`stigmax.nets.ConvEncoder`: the actor's over
+    ``env.obs_shape_chw``, the critic's over ``env.state_shape_chw`` (centralized) or
+    ``env.obs_shape_chw`` (local, IPPO).
+
     The actor's head follows the env's action space: categorical for (Multi)Discrete, a diagonal
     Gaussian (initial log-std ``config.log_std_init``) for Box.
     """
     _check_action_space(env)
-    kwargs = dict(
+    kwargs: dict[str, Any] = dict(
         hidden=config.hidden,
         mlp_layers=config.mlp_layers,
         activation=config.activation,
         recurrent=config.recurrent,
         layer_norm=config.layer_norm,
     )
+    actor_kwargs, critic_kwargs = dict(kwargs), dict(kwargs)
+    if config.encoder == "cnn":
+        channels = P.parse_widths(config.cnn_channels, "mappo", field="cnn_channels")
+        # A centralized critic reads the global state, whose grid has more channels than the obs.
+        critic_field = "obs_shape_chw" if config.critic == "local" else "state_shape_chw"
+        for target, field in ((actor_kwargs, "obs_shape_chw"), (critic_kwargs, critic_field)):
+            target.update(encoder="cnn", obs_shape=_grid_shape(env, field), cnn_channels=channels)
+    elif config.encoder != "mlp":
+        raise ValueError(f"mappo: 'encoder' = {config.encoder!r}; allowed: {', '.join(ENCODERS)}")
     dim = action_dim(env)
     if dim is not None:
-        actor = Actor(continuous_dim=dim, log_std_init=config.log_std_init, **kwargs)
+        actor = Actor(continuous_dim=dim, log_std_init=config.log_std_init, **actor_kwargs)
     else:
-        actor = Actor(num_actions=action_nvec(env), **kwargs)
-    return actor, Critic(**kwargs)
+        actor = Actor(num_actions=action_nvec(env), **actor_kwargs)
+    return actor, Critic(**critic_kwargs)
+
+
+def _grid_shape(env: MultiAgentEnv, field: str) -> tuple[int, int, int]:
+    """``env.<field>`` as ``(C, H, W)``, what ``encoder='cnn'`` reshapes the flat input to.
+
+    Raises:
+        ValueError: naming the field and the env when the env has no such grid layout.
+    """
+    shape = getattr(env, field, None)
+    if shape is None or len(tuple(shape)) != 3:
+        raise ValueError(
+            f"mappo: encoder 'cnn' needs env.{field} = (C, H, W), the grid layout of its flat "
+            f"inputs; {getattr(env, 'env_id', type(env).__name__)} has {field} = {shape!r} "
+            f"(use encoder 'mlp' for this env)"
+        )
+    return tuple(int(s) for s in shape)  # type: ignore[return-value]
 
 
 # ------------------------------------------------------------------------------------------ trainer

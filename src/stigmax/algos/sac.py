@@ -178,22 +178,7 @@ class SACConfig:
     @property
     def hidden_sizes(self) -> tuple[int, ...]:
         """``hidden`` as a tuple of widths."""
-        return parse_hidden(self.hidden)
-
-
-def parse_hidden(spec: str | Sequence[int], owner: str = "sac") -> tuple[int, ...]:
-    """``"256,128,64"`` or ``[256, 128, 64]`` → ``(256, 128, 64)``; raises naming ``hidden``."""
-    parts = spec.split(",") if isinstance(spec, str) else list(spec)
-    try:
-        sizes = tuple(int(str(p).strip()) for p in parts)
-    except ValueError:
-        sizes = ()
-    if not sizes or len(sizes) > 16 or any(not 1 <= s <= 4096 for s in sizes):
-        raise ValueError(
-            f"{owner}: 'hidden' = {spec!r} is not allowed; allowed: 1 to 16 comma-separated "
-            f"widths, each 1 <= width <= 4096, e.g. '256,128,64'"
-        )
-    return sizes
+        return P.parse_widths(self.hidden, "sac")
 
 
 def make_config(overrides: Mapping[str, Any] | None = None) -> SACConfig:
@@ -202,7 +187,7 @@ def make_config(overrides: Mapping[str, Any] | None = None) -> SACConfig:
     if isinstance(overrides.get("hidden"), (list, tuple)):
         overrides["hidden"] = ",".join(str(h) for h in overrides["hidden"])
     cfg = P.apply(SACConfig(), overrides, "sac")
-    hidden = parse_hidden(cfg.hidden)
+    hidden = P.parse_widths(cfg.hidden, "sac")
     cfg = dataclasses.replace(cfg, hidden=",".join(str(h) for h in hidden))
     if cfg.log_std_min >= cfg.log_std_max:
         raise ValueError(

@@ -165,3 +165,20 @@ def unknown_key_message(owner: str, key: str, known: Sequence[str] | Mapping[str
 def field_names(cls_or_obj: Any) -> list[str]:
     """Names of the dataclass fields, in declaration order."""
     return [f.name for f in dataclasses.fields(cls_or_obj)]
+
+
+def parse_widths(spec: str | Sequence[int], owner: str, field: str = "hidden") -> tuple[int, ...]:
+    """``"256,128,64"`` or ``[256, 128, 64]`` → ``(256, 128, 64)``: layer widths or channel counts
+    given as one config string (a YAML scalar or a ``--set`` value); raises naming ``owner`` and
+    ``field``."""
+    parts = spec.split(",") if isinstance(spec, str) else list(spec)
+    try:
+        sizes = tuple(int(str(p).strip()) for p in parts)
+    except ValueError:
+        sizes = ()
+    if not sizes or len(sizes) > 16 or any(not 1 <= s <= 4096 for s in sizes):
+        raise ValueError(
+            f"{owner}: {field!r} = {spec!r} is not allowed; allowed: 1 to 16 comma-separated "
+            f"widths, each 1 <= width <= 4096, e.g. '256,128,64'"
+        )
+    return sizes

@@ -1,6 +1,8 @@
 """Neural-network building blocks shared by every trainer (flax.linen)."""
 
 from stigmax.nets.core import (
+    DEFAULT_CNN_CHANNELS,
+    ENCODERS,
     INVALID_LOGIT,
     LOG_STD_INIT,
     LOG_STD_MAX,
@@ -11,6 +13,7 @@ from stigmax.nets.core import (
     VALUE_GAIN,
     Actor,
     CategoricalHead,
+    ConvEncoder,
     Critic,
     DiagGaussian,
     FeedForwardActor,
@@ -27,6 +30,8 @@ from stigmax.nets.core import (
 )
 
 __all__ = [
+    "DEFAULT_CNN_CHANNELS",
+    "ENCODERS",
     "INVALID_LOGIT",
     "LOG_STD_INIT",
     "LOG_STD_MAX",
@@ -37,6 +42,7 @@ __all__ = [
     "VALUE_GAIN",
     "Actor",
     "CategoricalHead",
+    "ConvEncoder",
     "Critic",
     "DiagGaussian",
     "FeedForwardActor",

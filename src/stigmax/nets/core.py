@@ -1,4 +1,5 @@
-"""Network building blocks for (recurrent) MAPPO: MLP torso, GRU with resets, action and value heads.
+"""Network building blocks for (recurrent) MAPPO: MLP or convolutional torso, GRU with resets, action
+and value heads.
 
 Written once so every trainer shares the same recurrent cell, the same reset convention and the same
 action distribution (JaxMARL copied its ``ScannedRNN`` into 14 files and a done-alignment fix reached one).
@@ -131,6 +132,105 @@ def kernel_initializer(kind: str, gain: float) -> nn.initializers.Initializer:
     if kind == "orthogonal":
         return orthogonal(gain)
     raise ValueError(f"unknown kernel_init {kind!r}; allowed: 'uniform', 'orthogonal'")
+
+
+# ------------------------------------------------------------------------------------------ conv torso
+ENCODERS = ("mlp", "cnn")
+"""The trunk encoders an :class:`Actor` / :class:`Critic` can use (``encoder``)."""
+DEFAULT_CNN_CHANNELS = (16, 32, 32)
+"""Default output channels of the three convolution stages of :class:`ConvEncoder`."""
+
+
+def _check_chw(obs_shape: Sequence[int], owner: str) -> tuple[int, int, int]:
+    """``obs_shape`` as a validated ``(C, H, W)`` tuple of positive ints.
+
+    Raises:
+        ValueError: naming ``owner`` and ``obs_shape`` when it is not three positive sizes.
+    """
+    shape = tuple(int(s) for s in obs_shape)
+    if len(shape) != 3 or any(s < 1 for s in shape):
+        raise ValueError(
+            f"{owner}: 'obs_shape' = {tuple(obs_shape)!r} must be (C, H, W), three positive sizes "
+            f"(the env's obs_shape_chw or state_shape_chw), as encoder 'cnn' needs"
+        )
+    return shape  # type: ignore[return-value]
+
+
+class ConvEncoder(nn.Module):
+    """Convolution stages over a channel-major grid observation, then Dense blocks.
+
+    The IPPO networks of the search-and-track study (``shared/seeds/002_*``) use three stages of
+    convolution, max-pooling and ReLU, then two hidden layers: convolutions keep the spatial layout of
+    the grid maps that an MLP would have to relearn from a flat vector. Each stage here is
+    ``Conv(c, 3x3, SAME) → max_pool(2x2, stride 2, SAME) → activation``; the SAME pooling rounds the
+    grid up (8 → 4 → 2 → 1), so grids down to 1x1 pass all three stages. The Dense part is an
+    :class:`MLP` without input LayerNorm (the convolutions see the raw [0, 1] maps), with LayerNorm
+    after each block when ``layer_norm`` (the stigmax trunk convention; the paper has none).
+
+    Observations come flattened channel-major (``C*H*W``, as ``env.obs_shape_chw`` documents) and flax
+    convolutions are NHWC, so the input is reshaped to ``(C, H, W)`` and transposed to ``(H, W, C)``.
+
+    Attributes:
+        obs_shape: ``(C, H, W)`` of one flattened input row.
+        channels: output channels of each convolution stage (three by default; any number >= 1).
+        hidden: widths of the Dense blocks after the flattened convolution output.
+        activation: activation name after each pooling and each Dense layer; sets the init gain.
+        layer_norm: LayerNorm after each Dense block.
+        kernel_init: ``orthogonal`` or ``uniform`` (:func:`kernel_initializer`), convs and Dense alike.
+    """
+
+    obs_shape: Sequence[int]
+    channels: Sequence[int] = DEFAULT_CNN_CHANNELS
+    hidden: Sequence[int] = (64, 64)
+    activation: str = "relu"
+    layer_norm: bool = True
+    kernel_init: str = "orthogonal"
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        """``x (..., C*H*W) -> (..., hidden[-1])``; any leading axes (e.g. ``(T, B)``).
+
+        Raises:
+            ValueError: if ``obs_shape`` is not ``(C, H, W)``, ``channels`` is empty or not positive,
+                or ``x``'s last axis is not ``C*H*W``.
+        """
+        c, h, w = _check_chw(self.obs_shape, "ConvEncoder")
+        channels = tuple(int(k) for k in self.channels)
+        if not channels or any(k < 1 for k in channels):
+            raise ValueError(
+                f"ConvEncoder: 'channels' = {tuple(self.channels)!r} must be one or more positive "
+                f"channel counts, e.g. {DEFAULT_CNN_CHANNELS}"
+            )
+        if x.shape[-1] != c * h * w:
+            raise ValueError(
+                f"ConvEncoder: input has {x.shape[-1]} features but obs_shape {(c, h, w)} "
+                f"needs C*H*W = {c * h * w}"
+            )
+        act, gain = activation_by_name(self.activation)
+        lead = x.shape[:-1]
+        # Channel-major rows → NHWC images; leading axes folded into one batch axis for conv/pool.
+        y = jnp.transpose(x.reshape((-1, c, h, w)), (0, 2, 3, 1))  # (N, H, W, C)
+        for i, feats in enumerate(channels):
+            y = nn.Conv(
+                feats,
+                (3, 3),
+                padding="SAME",
+                kernel_init=kernel_initializer(self.kernel_init, gain),
+                bias_init=nn.initializers.zeros,
+                name=f"conv_{i}",
+            )(y)
+            y = nn.max_pool(y, (2, 2), strides=(2, 2), padding="SAME")
+            y = act(y)
+        y = y.reshape((y.shape[0], -1))  # (N, h' * w' * channels[-1]), NHWC order
+        y = MLP(
+            tuple(self.hidden),
+            activation=self.activation,
+            layer_norm=self.layer_norm,
+            input_norm=False,
+            kernel_init=self.kernel_init,
+            name="mlp",
+        )(y)
+        return y.reshape((*lead, y.shape[-1]))
 
 
 # ------------------------------------------------------------------------------------------ GRU
@@ -414,6 +514,10 @@ class Trunk(nn.Module):
         layer_norm: LayerNorm on the input, after each MLP block and on the GRU output (the
             reference's). Off, training runs about 3x faster on CPU, where XLA's LayerNorm backward
             costs several times the Dense layers around it; inputs must then be on a unit scale.
+        encoder: ``mlp`` (the default) or ``cnn``: a :class:`ConvEncoder` (convolution stages, then
+            ``mlp_layers`` Dense blocks of width ``hidden``) in place of the MLP, for grid inputs.
+        obs_shape: ``(C, H, W)`` of the flattened input; required by ``cnn``, ignored by ``mlp``.
+        cnn_channels: output channels of the convolution stages (``cnn`` only).
     """
 
     hidden: int = 64
@@ -421,14 +525,31 @@ class Trunk(nn.Module):
     activation: str = "relu"
     recurrent: bool = True
     layer_norm: bool = True
+    encoder: str = "mlp"
+    obs_shape: Sequence[int] = ()
+    cnn_channels: Sequence[int] = DEFAULT_CNN_CHANNELS
 
     def setup(self) -> None:
-        self.torso = MLP(
-            (self.hidden,) * self.mlp_layers,
-            activation=self.activation,
-            layer_norm=self.layer_norm,
-            input_norm=self.layer_norm,
-        )
+        # The torso keeps the name `torso` for both encoders, so MLP parameter trees are unchanged.
+        if self.encoder == "cnn":
+            self.torso = ConvEncoder(
+                _check_chw(self.obs_shape, "Trunk"),
+                channels=tuple(self.cnn_channels),
+                hidden=(self.hidden,) * self.mlp_layers,
+                activation=self.activation,
+                layer_norm=self.layer_norm,
+            )
+        elif self.encoder == "mlp":
+            self.torso = MLP(
+                (self.hidden,) * self.mlp_layers,
+                activation=self.activation,
+                layer_norm=self.layer_norm,
+                input_norm=self.layer_norm,
+            )
+        else:
+            raise ValueError(
+                f"Trunk: unknown encoder {self.encoder!r}; allowed: {', '.join(ENCODERS)}"
+            )
         if self.recurrent:
             self.rnn = ResetGRU(self.hidden, layer_norm=self.layer_norm)
 
@@ -472,6 +593,9 @@ class Actor(nn.Module):
         layer_norm: LayerNorms in the trunk (see :class:`Trunk`).
         continuous_dim: ``D`` of a Box action space (``prod(shape)``): a Gaussian head instead.
         log_std_init: the Gaussian head's initial log-std (ignored for a categorical head).
+        encoder: ``mlp`` (default) or ``cnn``, the trunk's encoder (see :class:`Trunk`).
+        obs_shape: ``(C, H, W)`` of the flattened input, for ``cnn``.
+        cnn_channels: channels of the convolution stages, for ``cnn``.
     """
 
     num_actions: Sequence[int] = ()
@@ -482,6 +606,9 @@ class Actor(nn.Module):
     layer_norm: bool = True
     continuous_dim: int | None = None
     log_std_init: float = LOG_STD_INIT
+    encoder: str = "mlp"
+    obs_shape: Sequence[int] = ()
+    cnn_channels: Sequence[int] = DEFAULT_CNN_CHANNELS
 
     @property
     def continuous(self) -> bool:
@@ -490,7 +617,14 @@ class Actor(nn.Module):
 
     def setup(self) -> None:
         self.trunk = Trunk(
-            self.hidden, self.mlp_layers, self.activation, self.recurrent, self.layer_norm
+            self.hidden,
+            self.mlp_layers,
+            self.activation,
+            self.recurrent,
+            self.layer_norm,
+            encoder=self.encoder,
+            obs_shape=tuple(self.obs_shape),
+            cnn_channels=tuple(self.cnn_channels),
         )
         if self.continuous_dim is not None:
             if tuple(self.num_actions):
@@ -535,6 +669,9 @@ class Critic(nn.Module):
         activation: MLP activation name.
         recurrent: MLP → GRU → value when True, MLP → value when False.
         layer_norm: LayerNorms in the trunk (see :class:`Trunk`).
+        encoder: ``mlp`` (default) or ``cnn``, the trunk's encoder (see :class:`Trunk`).
+        obs_shape: ``(C, H, W)`` of the flattened input, for ``cnn``.
+        cnn_channels: channels of the convolution stages, for ``cnn``.
     """
 
     hidden: int = 64
@@ -542,10 +679,20 @@ class Critic(nn.Module):
     activation: str = "relu"
     recurrent: bool = True
     layer_norm: bool = True
+    encoder: str = "mlp"
+    obs_shape: Sequence[int] = ()
+    cnn_channels: Sequence[int] = DEFAULT_CNN_CHANNELS
 
     def setup(self) -> None:
         self.trunk = Trunk(
-            self.hidden, self.mlp_layers, self.activation, self.recurrent, self.layer_norm
+            self.hidden,
+            self.mlp_layers,
+            self.activation,
+            self.recurrent,
+            self.layer_norm,
+            encoder=self.encoder,
+            obs_shape=tuple(self.obs_shape),
+            cnn_channels=tuple(self.cnn_channels),
         )
         self.head = ValueHead()
 
