@@ -385,3 +385,27 @@ def test_sensitivity_checks_are_reported_apart_from_the_verdict(tmp_path: Path) 
     assert "**Verdict: reproduced** (1 of 1 checks held)." in report
     assert "Sensitivity analysis (a subset): not reproduced (0 of 1 checks held)" in report
     assert "| policies | reproduced (1/1) | not reproduced (0/1) |" in report
+
+
+def test_a_stored_run_matches_with_new_default_fields_and_not_with_other_settings(
+    tmp_path: Path,
+) -> None:
+    """A run written before a config field existed is still the run the experiment asks for; a run
+    with another setting is not (``ensure_trained`` refuses it instead of reusing it)."""
+    from stigmax.experiments.spec import Training
+    from stigmax.train import build, load_config
+
+    training = Training("mappo", str(ROOT / "configs/train/foraging.yaml"), {}, (0,), {})
+    resolved = build(load_config(training.config, training.overrides(0))).config
+    old = copy.deepcopy(resolved)
+    del old["algorithm"]  # the key and these fields came later; their defaults are what it ran
+    del old["algo"]["encoder"], old["algo"]["cnn_channels"]
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(old))
+    assert run_mod.stored_config_matches(training, 0, tmp_path)
+    other = copy.deepcopy(resolved)
+    other["algo"]["epochs"] = 9
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(other))
+    assert not run_mod.stored_config_matches(training, 0, tmp_path)
+    other = {**copy.deepcopy(resolved), "run": {**resolved["run"], "progress": False}}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(other))
+    assert run_mod.stored_config_matches(training, 0, tmp_path)  # run.progress is not training

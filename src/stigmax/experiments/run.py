@@ -50,21 +50,35 @@ def _comparable(config: dict[str, Any]) -> dict[str, Any]:
     return {**config, "run": run}
 
 
+def stored_config_matches(training: Training, seed: int, run_dir: Path) -> bool:
+    """Whether the run in ``run_dir`` was trained with the config ``training`` asks for ``seed``.
+
+    Both sides go through :func:`stigmax.train.build` (the stored one too), so a run written before
+    a config field was added compares with its default filled in (what the run did), and through
+    YAML, so tuples and lists compare equal.
+    """
+    from stigmax.train import build, load_config
+
+    def resolved(config: dict[str, Any]) -> dict[str, Any]:
+        return _comparable(yaml.safe_load(yaml.safe_dump(build(config).config)))
+
+    want = resolved(load_config(training.config, training.overrides(seed)))
+    have = resolved(yaml.safe_load((Path(run_dir) / "config.yaml").read_text()))
+    return want == have
+
+
 def ensure_trained(training: Training, seed: int, root: str | Path) -> str:
     """Trains (or finishes, or just finds) one seed's run of ``training``; returns its directory.
 
     A run directory that exists but was trained with a different config is an error, not silently
     reused: the experiment's results would otherwise describe a policy it did not specify.
     """
-    from stigmax.train import build, is_run_dir, load_config, train
+    from stigmax.train import is_run_dir, train
 
     run_dir = training.run_dir(Path(root), seed)
     overrides = training.overrides(seed)
     if is_run_dir(run_dir):
-        # Through YAML, as the run stored it, so tuples and lists compare equal.
-        want = yaml.safe_load(yaml.safe_dump(build(load_config(training.config, overrides)).config))
-        have = yaml.safe_load((run_dir / "config.yaml").read_text())
-        if _comparable(want) != _comparable(have):
+        if not stored_config_matches(training, seed, run_dir):
             raise ValueError(
                 f"{run_dir} holds a run trained with another config than training "
                 f"{training.name!r} (seed {seed}) asks for; remove it or use another --out"
