@@ -21,7 +21,15 @@ MODELS = ("boids", "vicsek", "couzin", "olfati_saber")
 
 @pytest.fixture(scope="module")
 def env() -> Any:
-    return stigmax.make("flocking-v0", num_agents=6, extended_obs=True, extended_neighbours=K)
+    # No termination: an episode that restarts at every crash keeps any swarm near the leader.
+    return stigmax.make(
+        "flocking-v0",
+        num_agents=6,
+        extended_obs=True,
+        extended_neighbours=K,
+        end_on_collision=False,
+        end_on_disintegration=False,
+    )
 
 
 def obs_of(
@@ -105,6 +113,17 @@ def test_models_back_away_from_a_drone_too_close(env: Any, name: str) -> None:
     assert a[0] < -0.2 and abs(a[1]) < 0.1 * abs(a[0])  # west, away
 
 
+@pytest.mark.parametrize("name", MODELS)
+def test_models_keep_off_the_leader_and_close_in_from_afar(env: Any, name: str) -> None:
+    """The leader is a drone: every model backs off it when close and heads for it from afar
+    (FlockView.leader_pull, the ring at r_in = 3 around it)."""
+    policy = make_policy(name, env, **({"eta": 0.0} if name == "vicsek" else {}))
+    near = act(policy, obs_of(env, leader=(1.2, 0.0)))
+    far = act(policy, obs_of(env, leader=(12.0, 0.0)))
+    assert near[0] < -0.05 and abs(near[1]) < 0.1 * abs(near[0]), near  # west, off the leader
+    assert far[0] > 0.05, far
+
+
 def test_vicsek_noise_spreads_the_heading_within_eta(env: Any) -> None:
     eta = 1.0
     policy = make_policy("vicsek", env, eta=eta, speed=1.0)  # 1 unit/s: actions stay unclipped
@@ -147,8 +166,9 @@ def test_olfati_saber_keeps_the_lattice_distance(env: Any) -> None:
 # ---------------------------------------------------------------------------- in the env
 @pytest.fixture(scope="module")
 def leader_errors(env: Any) -> dict[str, float]:
-    """Mean distance from the followers' centroid to the leader over 150 steps, per policy; one
-    compiled rollout for all of them (``lax.switch`` over the policies' ``act``)."""
+    """Mean follower-to-leader distance over 300 steps, per policy (not the centroid's: followers
+    on a ring around the leader have their centroid on it); one compiled rollout for all of them
+    (``lax.switch`` over the policies' ``act``)."""
     names = (*MODELS, "random")
     policies = [make_policy(n, env) for n in names]
     params = env.default_params
@@ -160,14 +180,13 @@ def leader_errors(env: Any) -> dict[str, float]:
         actions = jax.lax.switch(which, branches, k_act, obs)
         obs, state, *_ = env.step(k_step, state, actions, params)
         w = state.active / jnp.maximum(state.active.sum(), 1)
-        centroid = jnp.sum(state.pos * w[:, None], axis=0)
-        return (obs, state), jnp.linalg.norm(centroid - state.leader_pos)
+        return (obs, state), jnp.sum(jnp.linalg.norm(state.pos - state.leader_pos, axis=1) * w)
 
     @jax.jit
     def run(key: jax.Array, which: jax.Array) -> jax.Array:
         k0, k1 = jax.random.split(key)
         init = env.reset(k0, params)
-        _, err = jax.lax.scan(lambda c, k: body(c, k, which), init, jax.random.split(k1, 150))
+        _, err = jax.lax.scan(lambda c, k: body(c, k, which), init, jax.random.split(k1, 300))
         return jnp.mean(err)
 
     return {n: float(run(jax.random.key(0), jnp.int32(i))) for i, n in enumerate(names)}

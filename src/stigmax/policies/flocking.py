@@ -85,6 +85,25 @@ class FlockView:
         self.rel_vel = nb[..., 2:4] * max_speed
         self.valid = nb[..., 4] > 0.5
         self.dist = jnp.linalg.norm(self.rel_pos, axis=-1)
+        self.leader_dist = jnp.linalg.norm(self.leader, axis=-1)
+
+    def leader_pull(self, standoff: float) -> Array:
+        """``(N, 2)``: towards the leader beyond ``standoff``, away from it inside, magnitude
+        ``clip((d − standoff) / standoff, −1, 1)``; zero when it is not sensed.
+
+        The leader is a drone (touching it is a collision), so a follower seeks the ring at
+        ``standoff`` around it rather than its centre."""
+        gain = jnp.clip((self.leader_dist - standoff) / standoff, -1.0, 1.0)
+        return jnp.where(self.leader_seen[:, None], _unit(self.leader) * gain[:, None], 0.0)
+
+    def with_leader(self) -> tuple[Array, Array, Array]:
+        """The neighbours plus the leader as one more row: ``rel_pos (N, k+1, 2)``, ``valid``,
+        ``dist``. Its velocity is not observed, so only position terms (separation, repulsion,
+        lattice spacing) use it."""
+        pos = jnp.concatenate([self.rel_pos, self.leader[:, None]], axis=1)
+        valid = jnp.concatenate([self.valid, self.leader_seen[:, None]], axis=1)
+        dist = jnp.concatenate([self.dist, self.leader_dist[:, None]], axis=1)
+        return pos, valid, dist
 
     def obstacle_repulsion(self, radius: float) -> Array:
         """``(N, 2)``: away from every ray hit closer than ``radius``, weight ``(1 − d/radius)²``."""
@@ -121,6 +140,9 @@ class _FlockPolicy(Policy):
         self.max_speed = float(p.max_speed)
         self.max_force = float(p.max_force)
         self.dt = float(p.dt)
+        # Followers keep the good zone's inner edge from the leader (see FlockView.leader_pull).
+        if not hasattr(self, "r_leader"):
+            self.r_leader = float(p.r_in)
         for name, value in overrides.items():
             if not hasattr(self, name):
                 raise ValueError(
@@ -161,15 +183,16 @@ class BoidsPolicy(_FlockPolicy):
     def act(self, key: Array, obs: Array, carry: Any) -> tuple[Array, Any]:
         v = self.view(obs)
         valid = v.valid[..., None]
-        close = valid & (v.dist < self.r_separation)[..., None]
+        pos_l, valid_l, dist_l = v.with_leader()  # the leader is separated from like a neighbour
+        close = (valid_l & (dist_l < self.r_separation))[..., None]
         sep = -jnp.sum(
-            jnp.where(close, v.rel_pos / jnp.maximum(v.dist[..., None] ** 2, _EPS), 0.0), axis=1
+            jnp.where(close, pos_l / jnp.maximum(dist_l[..., None] ** 2, _EPS), 0.0), axis=1
         )
         count = jnp.maximum(jnp.sum(valid, axis=1), 1)
         mean_vel = v.vel + jnp.sum(jnp.where(valid, v.rel_vel, 0.0), axis=1) / count
         ali = jnp.where(jnp.any(valid, axis=1), mean_vel - v.vel, 0.0)
         coh = jnp.sum(jnp.where(valid, v.rel_pos, 0.0), axis=1) / count
-        lead = jnp.where(v.leader_seen[:, None], _unit(v.leader), 0.0)
+        lead = v.leader_pull(self.r_leader)
         steer = (
             self.w_separation * _unit(sep)
             + self.w_alignment * ali / self.max_speed
@@ -202,9 +225,7 @@ class VicsekPolicy(_FlockPolicy):
         near = (v.valid & (v.dist < self.r_align))[..., None]
         own = _unit(v.vel)
         heading = own + jnp.sum(jnp.where(near, _unit(v.vel[:, None] + v.rel_vel), 0.0), axis=1)
-        heading = heading + self.leader_weight * jnp.where(
-            v.leader_seen[:, None], _unit(v.leader), 0.0
-        )
+        heading = heading + self.leader_weight * v.leader_pull(self.r_leader)
         heading = heading + self.avoid_weight * v.obstacle_repulsion(self.r_avoid)
         angle = jnp.arctan2(heading[:, 1], heading[:, 0])
         angle = angle + self.eta * jax.random.uniform(key, angle.shape, minval=-0.5, maxval=0.5)
@@ -232,10 +253,11 @@ class CouzinPolicy(_FlockPolicy):
     def act(self, key: Array, obs: Array, carry: Any) -> tuple[Array, Any]:
         v = self.view(obs)
         valid, d = v.valid, v.dist
-        zr = (valid & (d < self.r_repulsion))[..., None]
+        pos_l, valid_l, dist_l = v.with_leader()  # the leader is in the zone of repulsion too
+        zr = (valid_l & (dist_l < self.r_repulsion))[..., None]
         zo = (valid & (d >= self.r_repulsion) & (d < self.r_orientation))[..., None]
         za = (valid & (d >= self.r_orientation) & (d < self.r_attraction))[..., None]
-        repel = -jnp.sum(jnp.where(zr, _unit(v.rel_pos), 0.0), axis=1)
+        repel = -jnp.sum(jnp.where(zr, _unit(pos_l), 0.0), axis=1)
         orient = jnp.sum(jnp.where(zo, _unit(v.vel[:, None] + v.rel_vel), 0.0), axis=1)
         attract = jnp.sum(jnp.where(za, _unit(v.rel_pos), 0.0), axis=1)
         social = jnp.where(
@@ -243,7 +265,7 @@ class CouzinPolicy(_FlockPolicy):
             _unit(repel),
             _unit(_unit(v.vel) * jnp.any(zo, axis=(1, 2))[:, None] + orient + attract),
         )
-        lead = jnp.where(v.leader_seen[:, None], _unit(v.leader), 0.0)
+        lead = v.leader_pull(self.r_leader)
         want = _unit(
             social + self.omega * lead + self.avoid_weight * v.obstacle_repulsion(self.r_avoid)
         )
@@ -306,12 +328,16 @@ class OlfatiSaberPolicy(_FlockPolicy):
         v = self.view(obs)
         eps = self.eps
         r_a, d_a = sigma_norm(jnp.array([self.r]), eps), sigma_norm(jnp.array([self.d]), eps)
+        # The α-lattice includes the leader (a drone); consensus only the followers (whose
+        # velocities are observed).
+        pos_l, valid_l, _ = v.with_leader()
+        z_l = sigma_norm(pos_l, eps)
+        n_ij = pos_l / jnp.sqrt(1.0 + eps * jnp.sum(pos_l**2, axis=-1, keepdims=True))
+        grad = phi_alpha(z_l, r_a, d_a, self.a, self.b, self.h_alpha)[..., None] * n_ij
+        u_alpha = jnp.sum(jnp.where(valid_l[..., None], grad, 0.0), axis=1)
         z = sigma_norm(v.rel_pos, eps)
-        n_ij = v.rel_pos / jnp.sqrt(1.0 + eps * jnp.sum(v.rel_pos**2, axis=-1, keepdims=True))
-        grad = phi_alpha(z, r_a, d_a, self.a, self.b, self.h_alpha)[..., None] * n_ij
         adj = bump(z / r_a, self.h_alpha)[..., None]
         valid = v.valid[..., None]
-        u_alpha = jnp.sum(jnp.where(valid, grad, 0.0), axis=1)
         u_consensus = jnp.sum(jnp.where(valid, adj * v.rel_vel, 0.0), axis=1)
         # β-agents: the obstacle rays' hit points, repulsive within d_beta.
         hits = v.obstacle[..., None] * jnp.asarray(RAY_DIRS)[None]  # (N, 24, 2) relative
@@ -324,9 +350,9 @@ class OlfatiSaberPolicy(_FlockPolicy):
         # γ-agent: the leader's position when sensed; velocity damped towards the neighbours'.
         count = jnp.maximum(jnp.sum(v.valid, axis=1, keepdims=True), 1)
         mean_rel_vel = jnp.sum(jnp.where(valid, v.rel_vel, 0.0), axis=1) / count
-        u_gamma = (
-            jnp.where(v.leader_seen[:, None], self.c1 * v.leader, 0.0) + self.c2 * mean_rel_vel
-        )
+        # γ-agent: navigational feedback to the ring at r_leader around the leader, not its centre.
+        to_ring = _unit(v.leader) * (v.leader_dist - self.r_leader)[:, None]
+        u_gamma = jnp.where(v.leader_seen[:, None], self.c1 * to_ring, 0.0) + self.c2 * mean_rel_vel
         u = self.c_alpha * (u_alpha + u_consensus) + self.c_beta * u_beta + u_gamma
         desired = v.vel + u * self.dt
         return self.velocity_to_action(v.vel, desired), carry
