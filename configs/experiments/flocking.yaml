@@ -52,13 +52,14 @@ studies:
     title: "1. PPO vs SAC vs curriculum PPO"
     question: >
       On the training task (a moving leader, 4 discs and 2 rectangles, 2,000-step episodes), which
-      algorithm's followers earn the most reward, survive longest and flock best?
+      algorithm's followers earn the most reward, survive longest and flock best (random actions as
+      the floor)?
     finding: >
       PPO reaches a far higher cumulative reward than SAC (tab. 6.2: 164k vs ~18k; tab. 6.5: 261k vs
       33k), and curriculum PPO the highest (tab. 6.5: 310k, "37.2 % higher mean reward than baseline
       PPO"; section 6.3.1: "around 15 % improvement over direct PPO").
     factors:
-      policy: [ppo, sac, ppo_curriculum]
+      policy: [ppo, sac, ppo_curriculum, random]
     metrics: [cumulative_reward, episode_length, collisions, order, cohesion, leader_error, fragmentation]
     analyses:
       - {test: anova1, metric: cumulative_reward, factor: policy, expect: significant}
@@ -66,8 +67,12 @@ studies:
         metric: cumulative_reward
         factor: policy
         reference: ppo
-        expect: {sac: lower, ppo_curriculum: higher}
-      - {test: welch, metric: episode_length, factor: policy, reference: ppo, expect: {sac: lower}}
+        expect: {sac: lower, ppo_curriculum: higher, random: lower}
+      - test: welch
+        metric: episode_length
+        factor: policy
+        reference: ppo
+        expect: {sac: lower, random: lower}
       - {test: iqm, metric: cumulative_reward, factor: policy}
     figures:
       - {kind: bars, metrics: [cumulative_reward, episode_length, order], x: policy}

@@ -47,7 +47,7 @@ studies:
   title: 1. PPO vs SAC vs curriculum PPO
   question: 'On the training task (a moving leader, 4 discs and 2 rectangles, 2,000-step
     episodes), which algorithm''s followers earn the most reward, survive longest
-    and flock best?
+    and flock best (random actions as the floor)?
 
     '
   finding: 'PPO reaches a far higher cumulative reward than SAC (tab. 6.2: 164k vs
@@ -61,6 +61,7 @@ studies:
     - ppo
     - sac
     - ppo_curriculum
+    - random
   metrics:
   - cumulative_reward
   - episode_length
@@ -81,12 +82,14 @@ studies:
     expect:
       sac: lower
       ppo_curriculum: higher
+      random: lower
   - test: welch
     metric: episode_length
     factor: policy
     reference: ppo
     expect:
       sac: lower
+      random: lower
   - test: iqm
     metric: cumulative_reward
     factor: policy
