@@ -113,6 +113,8 @@ class TinyEnv(MultiAgentEnv):
 # ---------------------------------------------------------------------------- cases
 
 _SMALL_OVERRIDES = ({"num_agents": 4, "max_steps": 40}, {"num_agents": 4}, {"max_steps": 40}, {})
+# Per-env extras that keep compiles small (a grid env's maps scale with the grid).
+_SMALL_EXTRA: dict[str, dict[str, Any]] = {"search-track-v0": {"grid_size": 12}}
 
 
 def _registered_ids() -> list[Any]:
@@ -134,7 +136,7 @@ def _env(case: str) -> MultiAgentEnv:
         else:
             for overrides in _SMALL_OVERRIDES:
                 try:
-                    _ENVS[case] = stigmax.make(case, **overrides)
+                    _ENVS[case] = stigmax.make(case, **overrides, **_SMALL_EXTRA.get(case, {}))
                     break
                 except ValueError:
                     continue
