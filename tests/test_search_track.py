@@ -74,18 +74,7 @@ def build(
         visited=jnp.zeros((G, G), bool),
     )
     # Episode counters start from zero, so metrics count only what the test's steps did.
-    zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
-    state = state.replace(
-        reward_sum=jnp.zeros((N,), jnp.float32),
-        spf_sum=jnp.zeros((N,), jnp.float32),
-        base_reward_sum=zero_f,
-        drone_reward_sum=zero_f,
-        detections=zero_i,
-        base_updates=zero_i,
-        relay_chains=zero_i,
-        messages=zero_i,
-        bytes=zero_f,
-    )
+    state = state.replace(**S.episode_counters(N))
     if fresh_lines:
         state = state.replace(
             line_maps=comms.delay_init(N + 1, (4, G, G), ENV.config.max_latency),

@@ -576,6 +576,20 @@ ActionDist = MultiCategorical | DiagGaussian
 """The action distributions an :class:`Actor` returns."""
 
 
+def _trunk_of(module: nn.Module) -> Trunk:
+    """The :class:`Trunk` an :class:`Actor` or :class:`Critic` builds from its own trunk fields."""
+    return Trunk(
+        module.hidden,
+        module.mlp_layers,
+        module.activation,
+        module.recurrent,
+        module.layer_norm,
+        encoder=module.encoder,
+        obs_shape=tuple(module.obs_shape),
+        cnn_channels=tuple(module.cnn_channels),
+    )
+
+
 class Actor(nn.Module):
     """:class:`Trunk` → action head; one network shared by all agents.
 
@@ -616,16 +630,7 @@ class Actor(nn.Module):
         return self.continuous_dim is not None
 
     def setup(self) -> None:
-        self.trunk = Trunk(
-            self.hidden,
-            self.mlp_layers,
-            self.activation,
-            self.recurrent,
-            self.layer_norm,
-            encoder=self.encoder,
-            obs_shape=tuple(self.obs_shape),
-            cnn_channels=tuple(self.cnn_channels),
-        )
+        self.trunk = _trunk_of(self)
         if self.continuous_dim is not None:
             if tuple(self.num_actions):
                 raise ValueError(
@@ -684,16 +689,7 @@ class Critic(nn.Module):
     cnn_channels: Sequence[int] = DEFAULT_CNN_CHANNELS
 
     def setup(self) -> None:
-        self.trunk = Trunk(
-            self.hidden,
-            self.mlp_layers,
-            self.activation,
-            self.recurrent,
-            self.layer_norm,
-            encoder=self.encoder,
-            obs_shape=tuple(self.obs_shape),
-            cnn_channels=tuple(self.cnn_channels),
-        )
+        self.trunk = _trunk_of(self)
         self.head = ValueHead()
 
     def __call__(self, carry: Array, state: Array, resets: Array) -> tuple[Array, Array]:

@@ -381,6 +381,22 @@ def spf_field(maps: Array, params: SearchTrackParams, radius: int) -> Array:
     return jnp.tanh(phi).astype(jnp.float32)
 
 
+def episode_counters(n: int) -> dict[str, Array]:
+    """The :class:`SearchTrackState` episode counters of ``n`` drones, zeroed (what a reset sets)."""
+    zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
+    return {
+        "reward_sum": jnp.zeros((n,), jnp.float32),
+        "spf_sum": jnp.zeros((n,), jnp.float32),
+        "base_reward_sum": zero_f,
+        "drone_reward_sum": zero_f,
+        "detections": zero_i,
+        "base_updates": zero_i,
+        "relay_chains": zero_i,
+        "messages": zero_i,
+        "bytes": zero_f,
+    }
+
+
 def sample_cells(key: Array, mask: Array, num: int) -> Array:
     """``num`` cells ``(num, 2)`` int32 ``(x, y)`` drawn uniformly (with replacement) where ``mask``."""
     w = mask.shape[1]
@@ -575,9 +591,8 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
         when = jax.random.randint(k_fail, (n,), 1, jnp.maximum(params.max_steps, 2))
         fail_time = jnp.where(rank < n_lost, when, jnp.iinfo(jnp.int32).max).astype(jnp.int32)
 
-        zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
         state = SearchTrackState(
-            time=zero_i,
+            time=jnp.zeros((), jnp.int32),
             alive=active,
             pos=pos,
             heading=jnp.zeros((n,), jnp.float32),
@@ -590,15 +605,7 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
             line_maps=comms.delay_init(n + 1, (NUM_SHARED, g, g), c.max_latency),
             line_stamps=comms.delay_init(n + 1, (t,), c.max_latency, jnp.int32),
             visited=jnp.zeros((g, g), bool),
-            reward_sum=jnp.zeros((n,), jnp.float32),
-            spf_sum=jnp.zeros((n,), jnp.float32),
-            base_reward_sum=zero_f,
-            drone_reward_sum=zero_f,
-            detections=zero_i,
-            base_updates=zero_i,
-            relay_chains=zero_i,
-            messages=zero_i,
-            bytes=zero_f,
+            **episode_counters(n),
         )
         knowledge, stats = self._knowledge_step(
             k_comm, state, pos, active, targets, state.time, params
