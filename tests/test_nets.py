@@ -3,6 +3,7 @@ the diagonal Gaussian head of continuous actors."""
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -480,3 +481,31 @@ def test_tiny_cnn_ippo_update_on_search_track_is_finite():
     for name in UPDATE_METRICS:
         assert np.all(np.isfinite(np.asarray(metrics[name]))), name
     assert float(metrics["grad_norm_actor"]) > 0 and float(metrics["grad_norm_critic"]) > 0
+
+
+@pytest.mark.parametrize("hw", [(8, 8), (5, 7)])
+def test_loop_friendly_conv_and_pool_match_lax_and_flax(hw):
+    """conv2d_same (its value and both gradients) equals lax.conv SAME, and max_pool_2x2 equals
+    nn.max_pool SAME, on even and odd grids: the custom VJP only changes how the gradient runs."""
+    from stigmax.nets.core import conv2d_same, max_pool_2x2
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, *hw, 4))
+    kernel = jax.random.normal(jax.random.PRNGKey(1), (3, 3, 4, 5))
+
+    def ref(x, k):
+        return jax.lax.conv_general_dilated(
+            x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+
+    np.testing.assert_allclose(conv2d_same(x, kernel), ref(x, kernel), rtol=1e-5, atol=1e-5)
+
+    def loss(f):
+        return lambda x, k: jnp.sum(jnp.sin(f(x, k)) * jnp.arange(5.0))
+
+    want = jax.grad(loss(ref), (0, 1))(x, kernel)
+    got = jax.jit(jax.grad(loss(conv2d_same), (0, 1)))(x, kernel)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+    pooled = max_pool_2x2(x)
+    np.testing.assert_array_equal(pooled, nn.max_pool(x, (2, 2), (2, 2), "SAME"))
+    assert pooled.shape == (3, (hw[0] + 1) // 2, (hw[1] + 1) // 2, 4)

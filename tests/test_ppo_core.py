@@ -206,6 +206,49 @@ def test_ppo_losses_match_numpy_and_hand_values():
     assert val(0.0, 0.0, -25.0) == pytest.approx(10.0 * (25.0 - 5.0))  # linear below -delta too
 
 
+def test_reverse_kl_penalty_estimates_kl_new_old_and_enters_the_loss():
+    """Over actions drawn from pi_old, the reverse-KL term converges to the exact KL(new || old)
+    of two categoricals (not the forward KL, which differs for these), never goes negative, and
+    adds kl_coef times itself to the total."""
+    p_old = np.array([0.6, 0.25, 0.1, 0.05])
+    p_new = np.array([0.25, 0.25, 0.25, 0.25])
+    exact_reverse = float(np.sum(p_new * np.log(p_new / p_old)))
+    exact_forward = float(np.sum(p_old * np.log(p_old / p_new)))
+    assert abs(exact_reverse - exact_forward) > 0.05  # the test can tell the two apart
+    acts = np.random.default_rng(0).choice(4, size=200_000, p=p_old)
+    olp, nlp = np.log(p_old)[acts], np.log(p_new)[acts]
+    z = jnp.zeros(acts.shape)
+    args = (jnp.asarray(nlp), jnp.asarray(olp), z, z, z, z, z)
+    _, info = pc.ppo_losses(*args)
+    assert float(info.reverse_kl) == pytest.approx(exact_reverse, rel=0.02)
+    assert float(info.approx_kl) == pytest.approx(exact_forward, rel=0.02)
+    t0, _ = pc.ppo_losses(*args, ent_coef=0.0)
+    t1, _ = pc.ppo_losses(*args, ent_coef=0.0, kl_coef=0.5)
+    assert float(t1 - t0) == pytest.approx(0.5 * float(info.reverse_kl), rel=1e-4)
+    # Per entry r log r - (r - 1) >= 0, so even a tiny batch never rewards moving away.
+    r = jnp.linspace(0.05, 4.0, 50)
+    _, small = pc.ppo_losses(jnp.log(r), jnp.zeros(50), *[jnp.zeros(50)] * 5)
+    assert float(small.reverse_kl) > 0.0
+
+    # Its gradient pulls the new logits back towards the old ones.
+    def penalty(logits: jax.Array) -> jax.Array:
+        new = jax.nn.log_softmax(logits)[acts[:5000]]
+        return pc.ppo_losses(new, jnp.asarray(olp[:5000]), *[jnp.zeros(5000)] * 5)[1].reverse_kl
+
+    logits = jnp.log(jnp.asarray(p_new, jnp.float32))
+    g = jax.grad(
+        lambda lg: pc.ppo_losses(
+            jax.nn.log_softmax(lg)[acts[:5000]],
+            jnp.asarray(olp[:5000]),
+            *[jnp.zeros(5000)] * 5,
+            ent_coef=0.0,
+            kl_coef=1.0,
+        )[0]
+    )(logits)
+    stepped = logits - 0.5 * g
+    assert float(penalty(stepped)) < float(penalty(logits))
+
+
 def test_masked_entries_change_neither_losses_nor_gradients():
     arrays, mask = _loss_batch()
     nlp, olp, adv, v, vo, ret, ent = arrays

@@ -375,7 +375,8 @@ def test_spf_matches_the_reference_and_has_the_documented_signs() -> None:
     assert phi[5, 5] < phi[5, 7] < 0.0  # a target attracts, most at its cell
     assert phi[0, 0] > phi[0, 2] > 0.0  # an ally repels where sensors would overlap
     assert phi[0, 6] < 0.0  # ... and attracts within communication range
-    assert phi[9, 9] > 0.0 and phi[9, 0] == 0.0  # searched cells need nobody; empty ones are 0
+    # Searched cells need nobody; empty ones are 0 (up to the FFT's float32 round-off).
+    assert phi[9, 9] > 0.0 and abs(phi[9, 0]) < 1e-6
 
 
 def test_spf_modes_change_obs_width_and_only_obs_reward_shapes(base_state) -> None:

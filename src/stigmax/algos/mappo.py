@@ -130,6 +130,13 @@ class MAPPOConfig:
         "sum(log_std) + const, so the bonus pushes every log-std up by the same force; 0 is common.",
     )
     vf_coef: float = P.param(1.0, lo=0.0, hi=100.0, doc="Value loss coefficient.")
+    kl_coef: float = P.param(
+        0.0,
+        lo=0.0,
+        hi=100.0,
+        doc="Reverse-KL penalty KL(pi_new || pi_old) on the policy loss (search-track document: "
+        "0.01); 0 = plain clipped PPO.",
+    )
     value_norm: bool = P.param(True, doc="Running value normalisation (debiased EMA).")
     value_norm_decay: float = P.param(0.99999, lo=0.0, hi=1.0, doc="Value-norm EMA decay.")
     hidden: int = P.param(64, lo=1, hi=4096, doc="MLP width and GRU state size.")
@@ -236,6 +243,7 @@ UPDATE_METRICS = (
     "value_loss",
     "entropy",
     "approx_kl",
+    "reverse_kl",
     "clip_fraction",
     "grad_norm_actor",
     "grad_norm_critic",
@@ -616,6 +624,7 @@ class MAPPO:
             huber_delta=cfg.huber_delta,
             ent_coef=cfg.ent_coef,
             vf_coef=cfg.vf_coef,
+            kl_coef=cfg.kl_coef,
         )
 
     def update(self, ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
@@ -693,6 +702,7 @@ class MAPPO:
             "value_loss": jnp.mean(infos.value_loss),
             "entropy": jnp.mean(infos.entropy),
             "approx_kl": jnp.mean(infos.approx_kl),
+            "reverse_kl": jnp.mean(infos.reverse_kl),
             "clip_fraction": jnp.mean(infos.clip_fraction),
             "grad_norm_actor": jnp.mean(norms[0]),
             "grad_norm_critic": jnp.mean(norms[1]),

@@ -210,6 +210,7 @@ class LossInfo:
     entropy: Array  # () mean policy entropy, before ``ent_coef``
     approx_kl: Array  # () estimate of KL(old || new): mean of (ratio - 1) - log ratio
     clip_fraction: Array  # () share of entries whose ratio left [1 - clip_eps, 1 + clip_eps]
+    reverse_kl: Array  # () estimate of KL(new || old): mean of ratio * log ratio - (ratio - 1)
 
 
 def huber(x: Array, delta: float) -> Array:
@@ -237,13 +238,22 @@ def ppo_losses(
     huber_delta: float = 10.0,
     ent_coef: float = 0.01,
     vf_coef: float = 1.0,
+    kl_coef: float = 0.0,
 ) -> tuple[Array, LossInfo]:
     """MAPPO's clipped policy and value losses, averaged over active agents only.
 
-    ``total = policy_loss + vf_coef * value_loss - ent_coef * entropy`` with
+    ``total = policy_loss + vf_coef * value_loss - ent_coef * entropy + kl_coef * reverse_kl`` with
 
     * ``policy_loss = -mean(min(ratio * A, clip(ratio, 1 ± clip_eps) * A))``, ``ratio = exp(new - old)``;
-    * ``value_loss = mean(max(huber(v - R), huber(v_old + clip(v - v_old, ±value_clip) - R)))``.
+    * ``value_loss = mean(max(huber(v - R), huber(v_old + clip(v - v_old, ±value_clip) - R)))``;
+    * ``reverse_kl = mean(ratio * log ratio - (ratio - 1))``, a penalty on KL(π_new ‖ π_old).
+
+    The reverse-KL term is the search-and-track document's (seeds/002, table 1: coefficient 0.01), a
+    soft trust region on top of the clip. It is estimated from the rollout's own actions, which were
+    drawn from π_old: ``E_old[r log r] = Σ π_new log(π_new / π_old)`` is exactly KL(new ‖ old) and
+    ``E_old[r − 1] = 0``, so the estimator is unbiased, never negative (``r log r ≥ r − 1``), works for
+    any action distribution, and needs nothing beyond the stored log-probabilities; its gradient is
+    KL's gradient in expectation. ``approx_kl`` is the matching estimator of the forward KL.
 
     All arrays share one shape (e.g. ``(L, N)`` for a mini-batch of chunks). Values, old values and returns
     must be on one scale: the normalised one when a :class:`ValueNormalizer` is used (normalise the raw
@@ -264,6 +274,7 @@ def ppo_losses(
         huber_delta: Huber δ of the value loss.
         ent_coef: entropy bonus coefficient.
         vf_coef: value loss coefficient (1 with separate actor and critic optimisers).
+        kl_coef: reverse-KL penalty coefficient (0 = plain PPO).
 
     Returns:
         ``(total, LossInfo)``, shaped for ``jax.value_and_grad(..., has_aux=True)``.
@@ -288,7 +299,8 @@ def ppo_losses(
     value_loss = masked_mean(value_err, mask)
 
     mean_entropy = masked_mean(active(entropy), mask)
-    total = policy_loss + vf_coef * value_loss - ent_coef * mean_entropy
+    reverse_kl = masked_mean(ratio * log_ratio - (ratio - 1.0), mask)
+    total = policy_loss + vf_coef * value_loss - ent_coef * mean_entropy + kl_coef * reverse_kl
 
     approx_kl = masked_mean(jax.lax.stop_gradient((ratio - 1.0) - log_ratio), mask)
     clipped = jax.lax.stop_gradient(jnp.abs(ratio - 1.0) > clip_eps)
@@ -299,6 +311,7 @@ def ppo_losses(
         entropy=mean_entropy,
         approx_kl=approx_kl,
         clip_fraction=clip_fraction,
+        reverse_kl=jax.lax.stop_gradient(reverse_kl),
     )
     return total, info
 

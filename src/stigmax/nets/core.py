@@ -156,6 +156,80 @@ def _check_chw(obs_shape: Sequence[int], owner: str) -> tuple[int, int, int]:
     return shape  # type: ignore[return-value]
 
 
+# Why not nn.Conv and nn.max_pool: inside a ``lax.scan`` or ``while`` loop (PPO's epoch and update
+# loops), XLA:CPU runs the weight-gradient convolution of ``lax.conv`` and the select-and-scatter of
+# ``max_pool``'s gradient on a slow path (jax-ml/jax#12868): a 3-stage 32 x 32 encoder's gradient took
+# 1,100 ms per loop iteration against 78 ms outside a loop. The VJP below computes the input
+# gradient as a forward convolution and the weight gradient as one im2col matmul, and the pooling is
+# a reshape and max; in a loop the same gradient takes ~35 ms (2-core Xeon, 128 rows; 1,090 ms per
+# 2,048 rows for channels 16-32-32 on a 32 x 32 grid).
+_NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+def _same_padding(kh: int, kw: int) -> list[tuple[int, int]]:
+    return [((kh - 1) // 2, kh // 2), ((kw - 1) // 2, kw // 2)]
+
+
+@jax.custom_vjp
+def conv2d_same(x: Array, kernel: Array) -> Array:
+    """Stride-1 SAME 2-D correlation ``x (N, H, W, C) ⊛ kernel (kh, kw, C, O) -> (N, H, W, O)``.
+
+    Equal to ``lax.conv_general_dilated(..., "SAME")`` (and ``nn.Conv``), with a VJP that stays
+    fast inside loops on the CPU (see above).
+    """
+    kh, kw = kernel.shape[:2]
+    return jax.lax.conv_general_dilated(
+        x, kernel, (1, 1), _same_padding(kh, kw), dimension_numbers=_NHWC
+    )
+
+
+def _conv2d_same_fwd(x: Array, kernel: Array) -> tuple[Array, tuple[Array, Array]]:
+    return conv2d_same(x, kernel), (x, kernel)
+
+
+def _conv2d_same_bwd(res: tuple[Array, Array], g: Array) -> tuple[Array, Array]:
+    x, kernel = res
+    kh, kw = kernel.shape[:2]
+    (top, _), (left, _) = _same_padding(kh, kw)
+    # d/dx: the output gradient correlated with the flipped kernel, input and output swapped.
+    flipped = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2)
+    pad = [(kh - 1 - top, top), (kw - 1 - left, left)]
+    dx = jax.lax.conv_general_dilated(g, flipped, (1, 1), pad, dimension_numbers=_NHWC)
+    # d/dkernel = im2col(x)ᵀ g: the kh·kw shifted copies of the padded input side by side, one matmul.
+    _, h, w, c = x.shape
+    xp = jnp.pad(x, ((0, 0), (top, kh - 1 - top), (left, kw - 1 - left), (0, 0)))
+    cols = jnp.concatenate(
+        [xp[:, i : i + h, j : j + w] for i in range(kh) for j in range(kw)], axis=-1
+    )  # (N, H, W, kh·kw·C), tap-major like the kernel's (kh, kw, C) layout
+    dk = cols.reshape(-1, kh * kw * c).T @ g.reshape(-1, g.shape[-1])
+    return dx, dk.reshape(kernel.shape).astype(kernel.dtype)
+
+
+conv2d_same.defvjp(_conv2d_same_fwd, _conv2d_same_bwd)
+
+
+def max_pool_2x2(x: Array) -> Array:
+    """2 × 2 max-pooling with stride 2 of ``(N, H, W, C)``, SAME (odd sizes padded at the end with
+    −inf, as ``nn.max_pool(x, (2, 2), (2, 2), "SAME")``), by a reshape and a max."""
+    n, h, w, c = x.shape
+    x = jnp.pad(x, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), constant_values=-jnp.inf)
+    return x.reshape(n, (h + 1) // 2, 2, (w + 1) // 2, 2, c).max(axis=(2, 4))
+
+
+class Conv3x3(nn.Module):
+    """A 3 × 3 SAME convolution with bias, parameters named and shaped as ``nn.Conv``'s
+    (``kernel (3, 3, C, O)``, ``bias (O,)``), computed by :func:`conv2d_same`."""
+
+    features: int
+    kernel_init: nn.initializers.Initializer = nn.initializers.lecun_normal()
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        kernel = self.param("kernel", self.kernel_init, (3, 3, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return conv2d_same(x, kernel) + bias
+
+
 class ConvEncoder(nn.Module):
     """Convolution stages over a channel-major grid observation, then Dense blocks.
 
@@ -211,16 +285,10 @@ class ConvEncoder(nn.Module):
         # Channel-major rows → NHWC images; leading axes folded into one batch axis for conv/pool.
         y = jnp.transpose(x.reshape((-1, c, h, w)), (0, 2, 3, 1))  # (N, H, W, C)
         for i, feats in enumerate(channels):
-            y = nn.Conv(
-                feats,
-                (3, 3),
-                padding="SAME",
-                kernel_init=kernel_initializer(self.kernel_init, gain),
-                bias_init=nn.initializers.zeros,
-                name=f"conv_{i}",
+            y = Conv3x3(
+                feats, kernel_init=kernel_initializer(self.kernel_init, gain), name=f"conv_{i}"
             )(y)
-            y = nn.max_pool(y, (2, 2), strides=(2, 2), padding="SAME")
-            y = act(y)
+            y = act(max_pool_2x2(y))
         y = y.reshape((y.shape[0], -1))  # (N, h' * w' * channels[-1]), NHWC order
         y = MLP(
             tuple(self.hidden),

@@ -127,8 +127,8 @@ Episode
     coverage (share of cells searched for targets at least once), messages (delivered messages) and
     bytes (their size), alive_agents, episode_length.
 
-Cost: the maps are ``(N + 1) · 4 · H · W`` floats per env; the SPF is two depthwise correlations of
-``(2 · spf_kernel_radius + 1)²`` taps per drone.
+Cost: the maps are ``(N + 1) · 4 · H · W`` floats per env; the SPF is two FFT correlations per drone
+with ``(2 · spf_kernel_radius + 1)²``-tap kernels.
 """
 
 from __future__ import annotations
@@ -367,16 +367,22 @@ def spf_kernels(params: SearchTrackParams, radius: int) -> Array:
 
 
 def spf_field(maps: Array, params: SearchTrackParams, radius: int) -> Array:
-    """Φ ``(N, H, W)`` of drones' merged maps ``(N, 4, H, W)`` (see the module docstring)."""
-    kernels = spf_kernels(params, radius)[:, None]  # (2, 1, K, K): one per input channel
+    """Φ ``(N, H, W)`` of drones' merged maps ``(N, 4, H, W)`` (see the module docstring).
+
+    The two correlations go through the FFT on a grid padded to ``H + 2·radius`` (so the circular
+    convolution equals the zero-padded linear one; the kernels are symmetric, so convolution equals
+    correlation). On a CPU that is ~45× faster than ``lax.conv`` with 21 × 21 depthwise kernels
+    (4.6 ms against 205 ms for 64 drones on 32 × 32, float32 error ~1e-6), which made the SPF 90 %
+    of an env step. The kernels' transforms do not depend on the drone, so under ``vmap`` over
+    envs with shared params they are computed once.
+    """
+    n, _, h, w = maps.shape
+    size = (h + 2 * radius, w + 2 * radius)
+    kf = jnp.fft.rfft2(spf_kernels(params, radius), s=size)  # (2, Ph, Pw // 2 + 1)
     x = jnp.stack([maps[:, TARGETS], maps[:, ALLIES]], axis=1)  # (N, 2, H, W)
-    y = jax.lax.conv_general_dilated(
-        x,
-        kernels,
-        window_strides=(1, 1),
-        padding=[(radius, radius), (radius, radius)],
-        feature_group_count=2,
-    )
+    y = jnp.fft.irfft2(jnp.fft.rfft2(x, s=size) * kf, s=size)[
+        ..., radius : radius + h, radius : radius + w
+    ]
     phi = params.spf_searched_weight * maps[:, SEARCHED_TARGETS] - y[:, 0] + y[:, 1]
     return jnp.tanh(phi).astype(jnp.float32)
 
