@@ -409,3 +409,48 @@ def test_a_stored_run_matches_with_new_default_fields_and_not_with_other_setting
     other = {**copy.deepcopy(resolved), "run": {**resolved["run"], "progress": False}}
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(other))
     assert run_mod.stored_config_matches(training, 0, tmp_path)  # run.progress is not training
+
+
+def test_training_eval_mode_and_threshold_parse_and_reach_the_cells(tmp_path: Path) -> None:
+    """``deterministic: false`` makes a trained policy's cells sample (a new cell id; greedy cells
+    keep the ids they had before the field existed), bad values are named, and the report times
+    each seed's first crossing of the training's ``threshold``."""
+    from stigmax.experiments.report import first_crossing, threshold_rows, write_report
+    from stigmax.runlog import MetricsLog
+
+    config = str(ROOT / "configs/train/foraging.yaml")
+    raw = tiny_raw(training={"t": {"config": config, "seeds": [0, 1], "threshold": 2.0}})
+    raw["studies"] = raw["studies"][:1]
+    raw["studies"][0]["factors"]["policy"] = ["t", "rules"]
+    raw["training_report"] = {"threshold_metric": "episode/food_delivered"}
+    greedy = parse(copy.deepcopy(raw))
+    raw["training"]["t"]["deterministic"] = False
+    sampled = parse(copy.deepcopy(raw))
+    g = [c for c in greedy.cells() if c.policy == "t"]
+    s = [c for c in sampled.cells() if c.policy == "t"]
+    assert all(c.deterministic for c in g) and not any(c.deterministic for c in s)
+    assert "deterministic" not in g[0].as_dict() and s[0].as_dict()["deterministic"] is False
+    assert {c.cell_id for c in g}.isdisjoint(c.cell_id for c in s)
+    rules = [c.cell_id for e in (greedy, sampled) for c in e.cells() if c.policy == "rules"]
+    assert rules[0] == rules[1]  # scripted cells are untouched
+    for key, value, message in (
+        ("deterministic", "no", "training.t.deterministic must be true or false"),
+        ("threshold", "high", "training.t.threshold must be a finite number"),
+    ):
+        bad = copy.deepcopy(raw)
+        bad["training"]["t"][key] = value
+        with pytest.raises(ValueError, match=message):
+            parse(bad)
+
+    assert first_crossing([0.5, float("nan"), 2.0, 3.0], [10, 20, 30, 40], 2.0) == 30
+    assert first_crossing([0.5, 1.0], [10, 20], 2.0) is None
+    for seed, series in ((0, [1.0, 2.5, 1.0]), (1, [0.0, 0.5, 1.5])):
+        log = MetricsLog(sampled.training["t"].run_dir(tmp_path, seed) / "metrics.jsonl")
+        for i, v in enumerate(series):
+            log.write({"env_steps": 100 * (i + 1), "episode/food_delivered": v})
+        log.close()
+    (row,) = threshold_rows(sampled, tmp_path)
+    assert row["steps"] == {0: 200, 1: None} and row["reached"] == 1 and row["mean_steps"] == 200
+    table = pd.DataFrame(columns=["study"])
+    report = write_report(sampled, tmp_path, table).read_text()
+    assert "| t | 2 | 0: 200, 1: not reached | 1/2 | 200 |" in report

@@ -8,6 +8,7 @@ is resumed), so it never describes cells that are not on disk.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -177,6 +178,77 @@ def _stability_lines(exp: Experiment, rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def first_crossing(values: Sequence[float], steps: Sequence[int], level: float) -> int | None:
+    """The env steps of the first point with ``value >= level`` (None when none reaches it)."""
+    for value, step in zip(values, steps, strict=True):
+        if np.isfinite(value) and value >= level:
+            return int(step)
+    return None
+
+
+def threshold_rows(exp: Experiment, root: Path) -> list[dict[str, Any]]:
+    """One row per training with a ``threshold``: the env steps each seed took to reach it.
+
+    The document's "steps to reach a reward threshold" (seeds/002, table 4), measured on
+    ``training_report.threshold_metric``'s logged series.
+    """
+    from stigmax.runlog import MetricsLog
+
+    key = exp.training_report.threshold_metric
+    rows: list[dict[str, Any]] = []
+    if key is None:
+        return rows
+    for t in exp.training.values():
+        if t.threshold is None:
+            continue
+        steps: dict[int, int | None] = {}
+        for s in t.seeds:
+            path = t.run_dir(root, s) / "metrics.jsonl"
+            if not path.is_file():
+                continue
+            points = [r for r in MetricsLog.read(path) if key in r and "env_steps" in r]
+            steps[s] = first_crossing(
+                [float(r[key]) for r in points], [r["env_steps"] for r in points], t.threshold
+            )
+        if steps:
+            reached = [v for v in steps.values() if v is not None]
+            rows.append(
+                {
+                    "training": t.name,
+                    **t.factors,
+                    "threshold": t.threshold,
+                    "steps": steps,
+                    "reached": len(reached),
+                    "seeds": len(steps),
+                    "mean_steps": float(np.mean(reached)) if reached else None,
+                }
+            )
+    return rows
+
+
+def _threshold_lines(exp: Experiment, rows: list[dict[str, Any]]) -> list[str]:
+    if not rows:
+        return []
+    lines = [
+        f"Env steps until `{exp.training_report.threshold_metric}` first reached each training's "
+        "threshold (a seed that never did is shown as 'not reached'; the mean is over the seeds "
+        "that did).",
+        "",
+        "| training | threshold | steps per seed | reached | mean steps |",
+        "|---|---:|---|---:|---:|",
+    ]
+    for r in rows:
+        per_seed = ", ".join(
+            f"{s}: {'not reached' if v is None else _fmt(v)}" for s, v in r["steps"].items()
+        )
+        mean = "—" if r["mean_steps"] is None else _fmt(r["mean_steps"])
+        lines.append(
+            f"| {r['training']} | {_fmt(r['threshold'])} | {per_seed} | "
+            f"{r['reached']}/{r['seeds']} | {mean} |"
+        )
+    return lines
+
+
 def write_report(exp: Experiment, root: Path, table: Any) -> Path:
     """Runs every study's analyses and figures; writes ``analysis.json`` and ``report.md``."""
     from stigmax.fileio import atomic_write_text
@@ -277,6 +349,10 @@ def write_report(exp: Experiment, root: Path, table: Any) -> Path:
     training = _training_lines(exp, root)
     if training:
         head += ["### Trained policies", "", *training, ""]
+    thresholds = threshold_rows(exp, root)
+    if thresholds:
+        head += [*_threshold_lines(exp, thresholds), ""]
+        all_results["steps_to_threshold"] = thresholds
     stability = stability_rows(exp, root)
     if stability:
         head += [*_stability_lines(exp, stability), ""]

@@ -133,7 +133,8 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
         actor = setup.trainer.actor
         # Keyed by the actor's architecture (its repr lists every field), not the training:
         # policies trained differently but shaped alike share one program.
-        ckey = ("learned", repr(actor), env.config, width, cell.episodes, horizon)
+        det = cell.deterministic
+        ckey = ("learned", repr(actor), env.config, width, cell.episodes, horizon, det)
         if ckey not in _EVALUATORS:
 
             def run(
@@ -143,8 +144,9 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
                 env: Any = env,
                 actor: Any = actor,
                 w: int | None = width,
+                det: bool = det,
             ) -> Any:
-                policy = LearnedPolicy(env, actor, actor_params, deterministic=True, obs_width=w)
+                policy = LearnedPolicy(env, actor, actor_params, deterministic=det, obs_width=w)
                 return make_evaluate(env, policy, cell.episodes, horizon)(k, p)
 
             _EVALUATORS[ckey] = jax.jit(run)

@@ -57,8 +57,8 @@ from stigmax.core import params as P
 ALIASES = {"swarm_size": "num_agents", "pheromone": "pheromone_enabled"}
 TOP_KEYS = ("name", "description", "source", "env", "env_config", "seed", "episodes", "alpha")
 TOP_KEYS += ("training", "training_report", "quick", "studies")
-TRAINING_REPORT_KEYS = ("eval_metric", "stability_metric", "drop_threshold")
-TRAINING_KEYS = ("config", "set", "seeds", "factors", "description")
+TRAINING_REPORT_KEYS = ("eval_metric", "stability_metric", "drop_threshold", "threshold_metric")
+TRAINING_KEYS = ("config", "set", "seeds", "factors", "description", "deterministic", "threshold")
 STUDY_KEYS = ("name", "title", "question", "finding", "factors", "fixed", "metrics", "analyses")
 STUDY_KEYS += ("figures", "episodes", "notes")
 QUICK_KEYS = ("episodes", "training_seeds", "training_set", "levels", "studies")
@@ -84,12 +84,14 @@ class TrainingReport:
     ``eval_metric``: the metrics.jsonl key whose last value is the final greedy evaluation;
     ``stability_metric``: a key whose series gets the training-stability figures of
     :mod:`stigmax.experiments.stability` (None: no stability table), drops counted at
-    ``drop_threshold``.
+    ``drop_threshold``; ``threshold_metric``: a key whose series is searched for the first point at
+    or above each training's ``threshold`` (the env steps to reach it; None: no such table).
     """
 
     eval_metric: str = "eval/food_delivered"
     stability_metric: str | None = None
     drop_threshold: float = 0.1
+    threshold_metric: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,6 +103,10 @@ class Training:
     set: dict[str, Any]
     seeds: tuple[int, ...]
     factors: dict[str, Any]
+    deterministic: bool = True
+    """Evaluate with the policy's mode (greedy) action; False samples, like training does."""
+    threshold: float | None = None
+    """Level of ``training_report.threshold_metric`` whose first crossing the report times."""
     fingerprint: str = dataclasses.field(default="", compare=False)
     """Hash of the train config file and the overrides, so a cell of a retrained policy is new.
     Taken once, when the training is made: editing the file mid-run must not re-key the cells."""
@@ -149,6 +155,7 @@ class Cell:
     overrides: dict[str, Any]
     episodes: int
     seed: int
+    deterministic: bool = True  # a trained policy acts greedily (False: samples its actions)
 
     @property
     def cell_id(self) -> str:
@@ -156,7 +163,12 @@ class Cell:
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
     def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The fields that identify the cell. ``deterministic`` only when False, so cells written
+        before the field existed keep their ids (and are not recomputed)."""
+        out = dataclasses.asdict(self)
+        if out["deterministic"]:
+            del out["deterministic"]
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,8 +220,11 @@ class Experiment:
                 training = self.training.get(policy)
                 seeds: Sequence[int | None] = training.seeds if training else (None,)
                 fp = training.fingerprint if training else None
+                det = training.deterministic if training else True
                 for seed in seeds:
-                    cell = Cell(policy, seed, fp, self.env, overrides, study.episodes, self.seed)
+                    cell = Cell(
+                        policy, seed, fp, self.env, overrides, study.episodes, self.seed, det
+                    )
                     out.append(StudyCell(study.name, cell, labels))
         return out
 
@@ -244,6 +259,18 @@ def _check_keys(mapping: Mapping[str, Any], allowed: Sequence[str], where: str) 
     for key in mapping:
         if key not in allowed:
             raise ValueError(P.unknown_key_message(where, str(key), allowed))
+
+
+def _bool(value: Any, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{where} must be true or false, got {value!r}")
+    return value
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ValueError(f"{where} must be a finite number, got {value!r}")
+    return float(value)
 
 
 def _seeds(value: Any, where: str) -> tuple[int, ...]:
@@ -419,6 +446,8 @@ def parse(
                 k: level_label(v)
                 for k, v in _require(t.get("factors") or {}, f"{where}.factors").items()
             },
+            _bool(t.get("deterministic", True), f"{where}.deterministic"),
+            None if t.get("threshold") is None else _number(t["threshold"], f"{where}.threshold"),
         )
     tr = dict(_require(raw.get("training_report") or {}, "training_report"))
     _check_keys(tr, TRAINING_REPORT_KEYS, "training_report")
@@ -428,10 +457,12 @@ def parse(
             f"training_report.drop_threshold must lie in (0, 1), got {tr['drop_threshold']!r}"
         )
     stability = tr.get("stability_metric")
+    threshold_metric = tr.get("threshold_metric")
     training_report = TrainingReport(
         str(tr.get("eval_metric", "eval/food_delivered")),
         None if stability is None else str(stability),
         threshold,
+        None if threshold_metric is None else str(threshold_metric),
     )
     registered = set(list_policies())
     for tname in training:

@@ -34,6 +34,7 @@ AGENT_EDGE = (10, 10, 14)
 HEADING_COLOUR = (245, 245, 245)
 DEAD_COLOUR = (120, 120, 120)
 TEXT_COLOUR = (235, 235, 235)
+LINK_COLOUR = (170, 230, 255)
 
 # Robust field scaling: values are divided by a high percentile of the positive cells, then passed
 # through log1p so that trails at a few percent of the peak remain visible instead of vanishing.
@@ -179,6 +180,11 @@ def render_frame(
             fill=OBSTACLE_FILL,
             outline=OBSTACLE_EDGE,
         )
+
+    # Links (communication edges) under the nest, items and agents, so the nodes stay visible.
+    link_w = max(1, round(size / 340))
+    for x0, y0, x1, y1 in np.asarray(scene.links, np.float64).reshape(-1, 4):
+        draw.line((x0 * s, (top - y0) * s, x1 * s, (top - y1) * s), fill=LINK_COLOUR, width=link_w)
 
     if scene.nest is not None:
         nx, ny, nr = (float(v) for v in scene.nest)

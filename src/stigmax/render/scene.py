@@ -27,6 +27,7 @@ class Scene:
     field: np.ndarray | None = None  # (C, H, W) field over the whole arena, row 0 at y = 0
     circles: np.ndarray = _field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) x, y, r
     rects: np.ndarray = _field(default_factory=lambda: np.zeros((0, 4)))  # (K, 4) x0, y0, x1, y1
+    links: np.ndarray = _field(default_factory=lambda: np.zeros((0, 4)))  # (L, 4) x0, y0, x1, y1
     nest: tuple[float, float, float] | None = None  # x, y, radius
     items: np.ndarray = _field(
         default_factory=lambda: np.zeros((0, 2))
