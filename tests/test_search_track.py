@@ -19,6 +19,7 @@ import pytest
 import stigmax
 from fast_jit import FAST
 from stigmax.core import comms
+from stigmax.policies.learned import observation_width_for
 from stigmax.render.frames import render_frame
 from stigmax.scenarios import search_track as S
 
@@ -385,6 +386,12 @@ def test_spf_modes_change_obs_width_and_only_obs_reward_shapes(base_state) -> No
     obs_none, state_none = NONE_RESET(key, STILL)
     chw = np.asarray(obs).reshape(N, *ENV.obs_shape_chw)
     np.testing.assert_array_equal(np.asarray(obs_none).reshape(N, 5, G, G), chw[:, :5])
+    # ... so the no-SPF width is a declared prefix: its policies play in an env with the SPF on.
+    none_width = int(np.asarray(obs_none).shape[-1])
+    assert ENV.observation_prefixes() == (ENV.obs_dim, none_width)
+    assert observation_width_for(ENV, none_width, "p") == none_width
+    none_env = stigmax.make("search-track-v0", **{**SMALL, "spf_mode": "none"})
+    assert none_env.observation_prefixes() == (none_width,)
     np.testing.assert_array_equal(chw[:, S.SPF], np.asarray(state.spf))
     assert np.all(np.asarray(state_none.spf) == 0.0) and np.any(np.asarray(state.spf) != 0.0)
 
@@ -497,3 +504,26 @@ def test_render_scene(base_state) -> None:
     assert scene.field.shape == (2, G, G) and scene.nest[:2] == (BASE[0] + 0.5, BASE[1] + 0.5)
     frame = render_frame(scene, size=64)
     assert frame.dtype == np.uint8 and frame.ndim == 3
+
+
+def test_render_scene_draws_the_radio_links_of_a_relay_chain(base_state) -> None:
+    """A chain base - drone 0 - drone 1 with comm radius 3: exactly those two links (drone 2 is
+    out of range of everyone, and a dead drone has no links), and the frame shows link pixels."""
+    from stigmax.render.frames import LINK_COLOUR
+
+    params = ENV.replace_params(comm_radius=3.0)
+    b = BASE
+    chain = build(base_state, [(b[0] + 3, b[1]), (b[0] + 6, b[1]), (0, 0)], [(9, 9), (9, 9)])
+    scene = ENV.render_scene(chain, params)
+    got = {tuple(row) for row in np.asarray(scene.links).tolist()}
+    c = lambda x, y: (x + 0.5, y + 0.5)  # noqa: E731 - cell centres
+    assert got == {(*c(b[0] + 3, b[1]), *c(b[0] + 6, b[1])), (*c(b[0] + 3, b[1]), *c(*b))}
+    frame = render_frame(scene, size=200, show_text=False)
+    assert np.any(np.all(frame == np.array(LINK_COLOUR, np.uint8), axis=-1))
+    dead = build(
+        base_state,
+        [(b[0] + 3, b[1]), (b[0] + 6, b[1]), (0, 0)],
+        [(9, 9), (9, 9)],
+        alive=[False, True, True],
+    )
+    assert len(ENV.render_scene(dead, params).links) == 0

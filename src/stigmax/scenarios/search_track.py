@@ -376,7 +376,7 @@ def spf_field(maps: Array, params: SearchTrackParams, radius: int) -> Array:
     of an env step. The kernels' transforms do not depend on the drone, so under ``vmap`` over
     envs with shared params they are computed once.
     """
-    n, _, h, w = maps.shape
+    h, w = maps.shape[-2:]
     size = (h + 2 * radius, w + 2 * radius)
     kf = jnp.fft.rfft2(spf_kernels(params, radius), s=size)  # (2, Ph, Pw // 2 + 1)
     x = jnp.stack([maps[:, TARGETS], maps[:, ALLIES]], axis=1)  # (N, 2, H, W)
@@ -477,6 +477,13 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
     def observation_space(self, params: SearchTrackParams | None = None) -> Box:
         """Maps in [0, 1], Φ in (−1, 1): flattened ``(C, H, W)``, see :attr:`obs_shape_chw`."""
         return Box(low=-1.0, high=1.0, shape=(self.obs_dim,))
+
+    def observation_prefixes(self) -> tuple[int, ...]:
+        """With the SPF in the observation, its first 5·H·W features (the five maps, channel-major)
+        are exactly the ``spf_mode = "none"`` observation, so a policy trained without the SPF plays
+        in an env that computes it, and every SPF mode is evaluated on the same episodes."""
+        g = self.config.grid_size
+        return (self.obs_dim, 5 * g * g) if self.use_spf else (self.obs_dim,)
 
     def action_space(self, params: SearchTrackParams | None = None) -> Discrete:
         return Discrete(self.num_moves)
@@ -753,7 +760,9 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
     # ------------------------------------------------------------------ rendering
     def render_scene(self, state: SearchTrackState, params: SearchTrackParams | None = None) -> Any:
         """Drones as agents (orange while they sense a target), targets as items, the base as the
-        nest; the field shows the base's knowledge: searched cells (green) and targets (magenta)."""
+        nest, radio links (every alive pair of nodes within ``comm_radius``) as lines, so a relay
+        chain shows as a path of links from a target's neighbourhood to the base; the field shows
+        the base's knowledge: searched cells (green) and targets (magenta)."""
         from stigmax.render.scene import Scene
 
         s = jax.device_get(state)
@@ -766,6 +775,11 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
         d2 = ((pos[:, None] - targets[None]) ** 2).sum(-1)
         sensing = np.any(d2 <= float(p.target_sensor_radius) ** 2, axis=1) & alive
         base_maps = np.asarray(s.maps)[-1]
+        nodes = np.concatenate([pos, np.asarray(self.base, np.float64)[None] + 0.5])
+        up = np.concatenate([alive, [True]])
+        near = ((nodes[:, None] - nodes[None]) ** 2).sum(-1) <= float(p.comm_radius) ** 2
+        i, j = np.nonzero(np.triu(near & up[:, None] & up[None], k=1))
+        links = np.concatenate([nodes[i], nodes[j]], axis=1)  # (L, 4)
         return Scene(
             width=float(g),
             height=float(g),
@@ -775,6 +789,7 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
             agent_alive=alive,
             agent_load=sensing,
             field=base_maps[[SEARCHED_TARGETS, TARGETS]],
+            links=links,
             nest=(float(self.base[0]) + 0.5, float(self.base[1]) + 0.5, 0.6),
             items=targets,
             title=f"{self.env_id}  t={int(s.time)}",
