@@ -363,6 +363,13 @@ def test_load_policy_acts_like_a_scripted_policy(cue_registered, tmp_path):
     assert main([*argv, "--set", "max_steps=4"]) == 0
     (result,) = json.loads((out / "metrics.json").read_text()).values()
     assert len(result["episodes"]["hits"]) == 2
+    # --sample: the trained policy samples; scripted names ignore it.
+    from stigmax.cli import make_cli_policy
+
+    assert make_cli_policy(str(run), env).deterministic
+    assert not make_cli_policy(str(run), env, sample=True).deterministic
+    assert type(make_cli_policy("random", env, sample=True)).__name__ == "RandomPolicy"
+    assert main([*argv, "--set", "max_steps=4", "--sample"]) == 0
 
 
 # ------------------------------------------------------------------------------------------ devices

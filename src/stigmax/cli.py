@@ -64,6 +64,16 @@ def record_video(
         return write_video(frames, path, fps=fps)
 
 
+def make_cli_policy(name: str, env: Any, sample: bool = False) -> Any:
+    """A scripted policy by name, or a trained run, greedy unless ``sample`` (``--sample``)."""
+    from stigmax.policies import make_policy
+    from stigmax.train import is_run_dir
+
+    return make_policy(
+        name, env, **({"deterministic": False} if sample and is_run_dir(name) else {})
+    )
+
+
 def evaluate_policies(
     env_id: str,
     policies: list[str],
@@ -71,19 +81,19 @@ def evaluate_policies(
     seed: int,
     overrides: dict[str, Any],
     conditions: dict[str, dict[str, Any]] | None = None,
+    sample: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Evaluates each policy (under each named param condition) on the same episode keys."""
     import jax
 
     import stigmax
-    from stigmax.policies import make_policy
     from stigmax.rollout import evaluate
 
     env = stigmax.make(env_id, **overrides)
     conditions = conditions or {"": {}}
     results: dict[str, dict[str, Any]] = {}
     for name in policies:
-        policy = make_policy(name, env)
+        policy = make_cli_policy(name, env, sample)
         for cond, changes in conditions.items():
             params = env.replace_params(**changes)
             t0 = time.perf_counter()
@@ -121,19 +131,20 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     import stigmax
-    from stigmax.policies import make_policy
 
     overrides = parse_overrides(args.set)
     out = Path(args.out)
     print(f"{args.env_id}: {args.policy} policy, {args.episodes} episodes, seed {args.seed}")
-    results = evaluate_policies(args.env_id, [args.policy], args.episodes, args.seed, overrides)
+    results = evaluate_policies(
+        args.env_id, [args.policy], args.episodes, args.seed, overrides, sample=args.sample
+    )
     atomic_write_text(out / "metrics.json", json.dumps(results, indent=2))
     print(f"metrics: {out / 'metrics.json'}")
     if args.video:
         env = stigmax.make(args.env_id, **overrides)
         path = record_video(
             env,
-            make_policy(args.policy, env),
+            make_cli_policy(args.policy, env, args.sample),
             args.seed,
             Path(args.video),
             args.video_steps or int(env.default_params.max_steps),
@@ -147,12 +158,11 @@ def cmd_view(args: argparse.Namespace) -> int:
     import jax
 
     import stigmax
-    from stigmax.policies import make_policy
     from stigmax.render.frames import render_frame
     from stigmax.render.viewer import Viewer
 
     env = stigmax.make(args.env_id, **parse_overrides(args.set))
-    policy = make_policy(args.policy, env)
+    policy = make_cli_policy(args.policy, env, args.sample)
     params = env.default_params
     step = jax.jit(lambda k, s, a: env.step(k, s, a, params))
     act = jax.jit(policy.act)
@@ -263,6 +273,11 @@ def _add_rollout_args(p: argparse.ArgumentParser, *, env_id: bool = True) -> Non
     if env_id:
         p.add_argument("env_id")
         p.add_argument("--policy", default="rules")
+        p.add_argument(
+            "--sample",
+            action="store_true",
+            help="a trained policy samples its actions instead of taking the greedy one",
+        )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="env override (repeatable)")
 
