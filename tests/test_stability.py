@@ -124,7 +124,7 @@ def test_the_report_tabulates_every_training_seed(tmp_path):
         }
     )
     report = write_report(exp, tmp_path, table).read_text()
-    assert "final greedy `eval/return`" in report and "| 13, 4 |" in report
+    assert "final `eval/return`" in report and "| 13, 4 |" in report
     assert "a fall of 20 % or more" in report
     rows = json.loads((tmp_path / "analysis.json").read_text())["training_stability"]
     assert (rows[0]["seed"], rows[0]["drops"], rows[0]["mean_recovery_steps"]) == (0, 1, 100.0)

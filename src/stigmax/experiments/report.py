@@ -90,7 +90,7 @@ def _training_lines(exp: Experiment, root: Path) -> list[str]:
     eval_key = exp.training_report.eval_metric
     lines = [
         "| training | config | overrides | seeds | env steps | agent steps | minutes (mean) | "
-        f"final greedy `{eval_key}` |",
+        f"final `{eval_key}` |",
         "|---|---|---|---|---:|---:|---:|---:|",
     ]
     for t in exp.training.values():

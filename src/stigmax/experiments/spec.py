@@ -81,7 +81,8 @@ def level_label(value: Any) -> str:
 class TrainingReport:
     """What the report's table of trained policies shows (top-level ``training_report``).
 
-    ``eval_metric``: the metrics.jsonl key whose last value is the final greedy evaluation;
+    ``eval_metric``: the metrics.jsonl key whose last value is the final evaluation (greedy unless
+    the run sets ``run.eval_deterministic: false``);
     ``stability_metric``: a key whose series gets the training-stability figures of
     :mod:`stigmax.experiments.stability` (None: no stability table), drops counted at
     ``drop_threshold``; ``threshold_metric``: a key whose series is searched for the first point at
