@@ -3,7 +3,7 @@
 # drones (the document's table 3 and 4), and what do 8 and 16 drones and a centralized critic add?
 #
 # SCALE. The document's world is 32 x 32 (target sensor 3, ally sensor 5, comm radius 10). On a
-# 2-core CPU the document's convolutional IPPO trains at ~110 env steps/s there with 4 drones, so
+# 2-core CPU a draft of the document's convolutional IPPO trained at ~60 env steps/s there (4 drones), so
 # 20 runs of the document's 1e5-1e6 steps do not fit a working day. This file runs the same world
 # at half the linear scale: a 16 x 16 grid with every radius halved (target 1.5, ally 2.5, comm 5,
 # SPF radii 3, spawn 1); time constants (map decay and eq. 1's tau = 50) and speeds (one cell per

@@ -6,7 +6,7 @@
 # Not given by the document, chosen here: learning rate, layer widths, rollout shape and budget.
 # The lr of 1e-3 and 4 mini-batches (12 Adam steps per update) learned visibly faster in a 60k-step
 # pilot than 3e-4 and 2 (base reward +0.12 against +0.03). On the document's 32 x 32 world this
-# config trains at ~110 env steps/s with 4 drones on a 2-core CPU; the experiment
+# config's draft trained at ~60 env steps/s with 4 drones on a 2-core CPU; the experiment
 # (configs/experiments/search_track.yaml) runs it on a half-scale world instead.
 #
 # Cases: `--set env_config.spf_mode=obs|none`, `--set env_config.num_agents=N`.
