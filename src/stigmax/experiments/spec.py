@@ -14,6 +14,9 @@ An experiment is a YAML mapping (``configs/experiments/*.yaml``)::
         set: {algo.total_env_steps: 1024000}
         seeds: [0, 1, 2]
         factors: {train_pheromone: on, curriculum: off}   # columns the results table carries
+        deterministic: true              # greedy at evaluation (false: sample, as in training)
+        threshold: 40                    # report the env steps to reach it (training_report)
+    training_report: {eval_metric: eval/food_delivered, threshold_metric: episode/food_delivered}
     quick: {...}                         # what --quick changes (see QUICK_KEYS)
     studies:
       - name: policies
