@@ -158,11 +158,11 @@ def _check_chw(obs_shape: Sequence[int], owner: str) -> tuple[int, int, int]:
 
 # Why not nn.Conv and nn.max_pool: inside a ``lax.scan`` or ``while`` loop (PPO's epoch and update
 # loops), XLA:CPU runs the weight-gradient convolution of ``lax.conv`` and the select-and-scatter of
-# ``max_pool``'s gradient on a slow path (jax-ml/jax#12868): a 3-stage 32 x 32 encoder's gradient took
-# 1,100 ms per loop iteration against 78 ms outside a loop. The VJP below computes the input
-# gradient as a forward convolution and the weight gradient as one im2col matmul, and the pooling is
-# a reshape and max; in a loop the same gradient takes ~35 ms (2-core Xeon, 128 rows; 1,090 ms per
-# 2,048 rows for channels 16-32-32 on a 32 x 32 grid).
+# ``max_pool``'s gradient on a slow path (jax-ml/jax#12868): a 3-stage 32 x 32 encoder's gradient on
+# 128 rows took 1,100 ms per loop iteration against 78 ms outside a loop. The VJP below computes the
+# input gradient as a forward convolution and the weight gradient as one im2col matmul, and the
+# pooling is a reshape and max. benchmarks/bench_grid_cnn.py (2-core Xeon, 2,048 rows, channels
+# 16-32-32 on 32 x 32, in a scan): 72.5 s per gradient with nn.Conv + nn.max_pool, 1.08 s with these.
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
 
