@@ -73,6 +73,9 @@ class Compiled:
         wanted = {**SMALL, **EXTRA.get(env_id, {})}
         self.overrides = {k: v for k, v in wanted.items() if k in known}
         self.env = stigmax.make(env_id, **self.overrides)
+        # Float leaves of two different programs agree to this (search-track's SPF goes through an
+        # FFT, whose float32 round-off, ~1e-6 of its unit range, depends on the batch shape).
+        self.atol = FLOAT_ATOL.get(env_id, 1e-6)
         if wrap is not None:
             self.env = wrap(self.env)
         env = self.env
@@ -117,6 +120,9 @@ class Compiled:
         return first, out
 
 
+FLOAT_ATOL = {"search-track-v0": 1e-5}
+
+
 @functools.cache
 def compiled(env_id: str) -> Compiled:
     return Compiled(env_id)
@@ -134,10 +140,10 @@ def _np(x):
     return np.asarray(x)
 
 
-def assert_tree_equal(a, b, what="", exact=True):
-    """Leaf-by-leaf equality. ``exact=False`` allows float leaves a few ulp apart: two different
-    compiled programs (batched and unbatched, say) may round a float op differently; the same
-    program on the same input must agree bit for bit (``exact=True``)."""
+def assert_tree_equal(a, b, what="", exact=True, atol=1e-6):
+    """Leaf-by-leaf equality. ``exact=False`` allows float leaves a few ulp apart (``atol``): two
+    different compiled programs (batched and unbatched, say) may round a float op differently; the
+    same program on the same input must agree bit for bit (``exact=True``)."""
     la, ta = jax.tree_util.tree_flatten(a)
     lb, tb = jax.tree_util.tree_flatten(b)
     assert ta == tb, what
@@ -147,7 +153,7 @@ def assert_tree_equal(a, b, what="", exact=True):
         if exact or not jnp.issubdtype(x.dtype, jnp.floating):
             assert np.array_equal(x, y, equal_nan=True), (what, i, np.argwhere(x != y)[:5])
         else:
-            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6, err_msg=f"{what} leaf {i}")
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=atol, err_msg=f"{what} leaf {i}")
 
 
 def tree_equal(a, b) -> bool:
@@ -246,14 +252,18 @@ def test_batched_reset_and_vmapped_step_agree_with_single_env(env_id):
     for i in range(B):
         obs, state = fx.reset(ks[i], fx.params)
         assert_tree_equal(
-            (obs_b[i], tree_index(states_b, i)), (obs, state), f"reset {i}", exact=False
+            (obs_b[i], tree_index(states_b, i)),
+            (obs, state),
+            f"reset {i}",
+            exact=False,
+            atol=fx.atol,
         )
     out_b = fx.vstep(ks[B:], states_b, fx.batch_actions[0], fx.params)
     assert out_b[2].shape == (B, fx.n) and out_b[3].shape == (B, fx.n)
     assert out_b[5]["episode_done"].shape == (B,)
     for i in range(B):
         out = fx.step(ks[B + i], tree_index(states_b, i), fx.batch_actions[0, i], fx.params)
-        assert_tree_equal(tree_index(out_b, i), out, f"step {i}", exact=False)
+        assert_tree_equal(tree_index(out_b, i), out, f"step {i}", exact=False, atol=fx.atol)
     # Different keys give different episodes.
     assert not np.array_equal(np.asarray(obs_b[0]), np.asarray(obs_b[1]))
 
@@ -322,7 +332,9 @@ def test_auto_reset_exactly_at_max_steps(env_id):
             # between the two programs) ...
             key_reset = jax.random.split(jnp.asarray(ks[t]))[1]
             obs_r, state_r = fx.reset(key_reset, params)
-            assert_tree_equal((new_obs, new_state), (obs_r, state_r), "auto-reset", exact=False)
+            assert_tree_equal(
+                (new_obs, new_state), (obs_r, state_r), "auto-reset", exact=False, atol=fx.atol
+            )
             # ... while the final observation still belongs to the old one.
             assert not np.array_equal(np.asarray(info["final_observation"]), np.asarray(new_obs))
         state = new_state
@@ -353,7 +365,7 @@ def _compare_batch_paths(fx, params, states, seed, steps):
     for t in range(steps):
         out_v = fx.vstep(ks[t], states, fx.batch_actions[t], params)
         out_b = fx.step_batch(ks[t], states, fx.batch_actions[t], params)
-        assert_tree_equal(out_b, out_v, f"step {t}", exact=False)
+        assert_tree_equal(out_b, out_v, f"step {t}", exact=False, atol=fx.atol)
         states = out_v[1]
         pattern.append(np.asarray(out_v[5]["episode_done"]))
     return np.array(pattern)
@@ -396,7 +408,9 @@ def test_batches_over_params_match_single_envs(env_id):
     obs, states = reset(keys(19, B), batched)
     for i in range(B):
         want = fx.reset(keys(19, B)[i], plist[i])
-        assert_tree_equal((obs[i], tree_index(states, i)), want, f"reset {i}", exact=False)
+        assert_tree_equal(
+            (obs[i], tree_index(states, i)), want, f"reset {i}", exact=False, atol=fx.atol
+        )
     steps = 12
     ks = keys(20, steps * B).reshape(steps, B, -1)
     pattern = []
@@ -404,7 +418,9 @@ def test_batches_over_params_match_single_envs(env_id):
         out = step(ks[t], states, fx.batch_actions[t], batched)
         for i in range(B):
             want = fx.step(ks[t, i], tree_index(states, i), fx.batch_actions[t, i], plist[i])
-            assert_tree_equal(tree_index(out, i), want, f"step {t} env {i}", exact=False)
+            assert_tree_equal(
+                tree_index(out, i), want, f"step {t} env {i}", exact=False, atol=fx.atol
+            )
         states = out[1]
         pattern.append(np.asarray(out[5]["episode_done"]))
     np.testing.assert_array_equal(np.nonzero(np.array(pattern)[:, 0])[0], [4, 9])
