@@ -775,10 +775,11 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
         d2 = ((pos[:, None] - targets[None]) ** 2).sum(-1)
         sensing = np.any(d2 <= float(p.target_sensor_radius) ** 2, axis=1) & alive
         base_maps = np.asarray(s.maps)[-1]
+        # The env's own link rule (core.comms.comm_graph), on cell centres.
         nodes = np.concatenate([pos, np.asarray(self.base, np.float64)[None] + 0.5])
         up = np.concatenate([alive, [True]])
-        near = ((nodes[:, None] - nodes[None]) ** 2).sum(-1) <= float(p.comm_radius) ** 2
-        i, j = np.nonzero(np.triu(near & up[:, None] & up[None], k=1))
+        adj = comms.comm_graph(jnp.asarray(nodes, jnp.float32), jnp.asarray(up), p.comm_radius)
+        i, j = np.nonzero(np.triu(np.asarray(adj), k=1))
         links = np.concatenate([nodes[i], nodes[j]], axis=1)  # (L, 4)
         return Scene(
             width=float(g),
