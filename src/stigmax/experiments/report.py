@@ -16,7 +16,7 @@ import numpy as np
 
 from stigmax.experiments import figures as F
 from stigmax.experiments.analysis import WHY, run_analysis, select, verdict
-from stigmax.experiments.spec import Experiment, Study, level_label
+from stigmax.experiments.spec import Experiment, Study, Training, level_label
 
 REPORT_FILE = "report.md"
 ANALYSIS_FILE = "analysis.json"
@@ -128,10 +128,23 @@ def _training_lines(exp: Experiment, root: Path) -> list[str]:
     return lines
 
 
+def logged_series(
+    training: Training, seed: int, root: Path, key: str
+) -> tuple[list[float], list[int]] | None:
+    """``(values, env_steps)`` of ``key`` in one training seed's ``metrics.jsonl``, in log order
+    (records without it skipped); None when the run has no metrics file yet."""
+    from stigmax.runlog import MetricsLog
+
+    path = training.run_dir(root, seed) / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    points = [r for r in MetricsLog.read(path) if key in r and "env_steps" in r]
+    return [float(r[key]) for r in points], [int(r["env_steps"]) for r in points]
+
+
 def stability_rows(exp: Experiment, root: Path) -> list[dict[str, Any]]:
     """One row per training seed: the section-6.3.2 stability figures of its training curve."""
     from stigmax.experiments.stability import stability_summary
-    from stigmax.runlog import MetricsLog
 
     key = exp.training_report.stability_metric
     rows: list[dict[str, Any]] = []
@@ -139,17 +152,10 @@ def stability_rows(exp: Experiment, root: Path) -> list[dict[str, Any]]:
         return rows
     for t in exp.training.values():
         for s in t.seeds:
-            path = t.run_dir(root, s) / "metrics.jsonl"
-            if not path.is_file():
+            series = logged_series(t, s, root, key)
+            if not series or not series[0]:
                 continue
-            points = [r for r in MetricsLog.read(path) if key in r and "env_steps" in r]
-            if not points:
-                continue
-            summary = stability_summary(
-                [r[key] for r in points],
-                [r["env_steps"] for r in points],
-                exp.training_report.drop_threshold,
-            )
+            summary = stability_summary(*series, exp.training_report.drop_threshold)
             rows.append({"training": t.name, "seed": s, **summary})
     return rows
 
@@ -192,8 +198,6 @@ def threshold_rows(exp: Experiment, root: Path) -> list[dict[str, Any]]:
     The document's "steps to reach a reward threshold" (seeds/002, table 4), measured on
     ``training_report.threshold_metric``'s logged series.
     """
-    from stigmax.runlog import MetricsLog
-
     key = exp.training_report.threshold_metric
     rows: list[dict[str, Any]] = []
     if key is None:
@@ -203,13 +207,9 @@ def threshold_rows(exp: Experiment, root: Path) -> list[dict[str, Any]]:
             continue
         steps: dict[int, int | None] = {}
         for s in t.seeds:
-            path = t.run_dir(root, s) / "metrics.jsonl"
-            if not path.is_file():
-                continue
-            points = [r for r in MetricsLog.read(path) if key in r and "env_steps" in r]
-            steps[s] = first_crossing(
-                [float(r[key]) for r in points], [r["env_steps"] for r in points], t.threshold
-            )
+            series = logged_series(t, s, root, key)
+            if series is not None:
+                steps[s] = first_crossing(*series, t.threshold)
         if steps:
             reached = [v for v in steps.values() if v is not None]
             rows.append(
