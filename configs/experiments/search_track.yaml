@@ -30,7 +30,7 @@ description: >
   sweep baselines; trained 4-drone policies flown by 8 and 16 drones.
 source: seeds/002_04141a8596298d7d.txt
 env: search-track-v0
-env_config: &world
+env_config:
   grid_size: 16
   target_sensor_radius: 1.5
   ally_sensor_radius: 2.5
@@ -47,70 +47,70 @@ alpha: 0.05
 training:
   ippo_spf_reward_1:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: obs_reward, env_config.num_agents: 1, algo.total_env_steps: 102400}
+    set: {<<: &half {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, algo.total_env_steps: 102400}, env_config.spf_mode: obs_reward, env_config.num_agents: 1}
     seeds: [0, 1]
     factors: {spf: "obs+reward", critic: ippo, drones: 1}
     deterministic: false
     threshold: 0.21
   ippo_spf_obs_1:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: obs, env_config.num_agents: 1, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: obs, env_config.num_agents: 1}
     seeds: [0, 1]
     factors: {spf: "obs", critic: ippo, drones: 1}
     deterministic: false
     threshold: 0.21
   ippo_no_spf_1:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: none, env_config.num_agents: 1, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: none, env_config.num_agents: 1}
     seeds: [0, 1]
     factors: {spf: "none", critic: ippo, drones: 1}
     deterministic: false
     threshold: 0.21
   ippo_spf_reward_2:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: obs_reward, env_config.num_agents: 2, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: obs_reward, env_config.num_agents: 2}
     seeds: [0, 1]
     factors: {spf: "obs+reward", critic: ippo, drones: 2}
     deterministic: false
     threshold: 0.35
   ippo_spf_obs_2:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: obs, env_config.num_agents: 2, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: obs, env_config.num_agents: 2}
     seeds: [0, 1]
     factors: {spf: "obs", critic: ippo, drones: 2}
     deterministic: false
     threshold: 0.35
   ippo_no_spf_2:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: none, env_config.num_agents: 2, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: none, env_config.num_agents: 2}
     seeds: [0, 1]
     factors: {spf: "none", critic: ippo, drones: 2}
     deterministic: false
     threshold: 0.35
   ippo_spf_reward_4:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: obs_reward, env_config.num_agents: 4, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: obs_reward, env_config.num_agents: 4}
     seeds: [0, 1]
     factors: {spf: "obs+reward", critic: ippo, drones: 4}
     deterministic: false
     threshold: 0.52
   ippo_spf_obs_4:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: obs, env_config.num_agents: 4, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: obs, env_config.num_agents: 4}
     seeds: [0, 1]
     factors: {spf: "obs", critic: ippo, drones: 4}
     deterministic: false
     threshold: 0.52
   ippo_no_spf_4:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: none, env_config.num_agents: 4, algo.total_env_steps: 102400}
+    set: {<<: *half, env_config.spf_mode: none, env_config.num_agents: 4}
     seeds: [0, 1]
     factors: {spf: "none", critic: ippo, drones: 4}
     deterministic: false
     threshold: 0.52
   mappo_no_spf_4:
     config: configs/train/search_track_ippo.yaml
-    set: {env_config.grid_size: 16, env_config.target_sensor_radius: 1.5, env_config.ally_sensor_radius: 2.5, env_config.comm_radius: 5, env_config.spf_target_radius: 3, env_config.spf_overlap_radius: 3, env_config.spf_kernel_radius: 5, env_config.spawn_radius: 1, env_config.spf_mode: none, env_config.num_agents: 4, algo.total_env_steps: 102400, algo.critic: centralized}
+    set: {<<: *half, env_config.spf_mode: none, env_config.num_agents: 4, algo.critic: centralized}
     seeds: [0, 1]
     factors: {spf: "none", critic: mappo, drones: 4}
     deterministic: false
