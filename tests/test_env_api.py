@@ -173,6 +173,15 @@ def tree_stack(trees):
     return jax.tree_util.tree_map(lambda *xs: np.stack([_np(x) for x in xs]), *trees)
 
 
+def finite_metrics(env, metrics: dict) -> dict:
+    """The metrics that must always be finite: all but the env's ``nan_metrics`` (NaN until their
+    event happens), which must never be infinite."""
+    for name, value in metrics.items():
+        if name.startswith(env.nan_metrics):
+            assert not np.any(np.isinf(_np(value))), name
+    return {k: v for k, v in metrics.items() if not k.startswith(env.nan_metrics)}
+
+
 def tree_finite(tree) -> bool:
     return all(
         np.all(np.isfinite(_np(x)))
@@ -228,8 +237,11 @@ def test_step_shapes_dtypes_and_info(env_id):
         assert info["final_observation"].shape == obs.shape
         assert info["final_observation"].dtype == jnp.float32
         assert isinstance(info["metrics"], dict) and info["metrics"]
-        for value in info["metrics"].values():
-            assert jnp.shape(value) == () and np.isfinite(float(value))
+        for name, value in info["metrics"].items():
+            assert jnp.shape(value) == ()
+            assert np.isfinite(float(value)) or (
+                name.startswith(fx.env.nan_metrics) and np.isnan(float(value))
+            ), name
         # The state keeps its structure, shapes and dtypes (a scan carry needs that).
         assert tree_signature(state) == tree_signature(state0)
         gs = fx.global_state(state, fx.params)
@@ -292,7 +304,7 @@ def test_long_random_rollout_stays_finite_and_resets(env_id):
         assert np.all(np.isfinite(np.asarray(obs))), t
         assert np.all(np.isfinite(np.asarray(reward))), t
         assert np.all(np.isfinite(np.asarray(info["final_observation"]))), t
-        assert tree_finite(info["metrics"]), t
+        assert tree_finite(finite_metrics(fx.env, info["metrics"])), t
         if t % 10 == 0 or bool(info["episode_done"]):
             assert tree_finite(state), t
             gs = np.asarray(fx.global_state(state, params))

@@ -72,6 +72,9 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
     """
 
     env_id: str = "unregistered"
+    nan_metrics: tuple[str, ...] = ()
+    """Prefixes of metrics that are NaN until their event happens (e.g. the time of the k-th
+    delivery); every other metric is always finite."""
     config: Any
     _default_params: Any
 

@@ -34,6 +34,7 @@ _SCENARIO_MODULES = (
     "stigmax.scenarios.foraging",
     "stigmax.scenarios.flocking",
     "stigmax.scenarios.search_track",
+    "stigmax.scenarios.boxes",
 )
 
 

@@ -131,6 +131,39 @@ def raycast_obstacles(
     )
 
 
+def raycast_discs(
+    origins: Array,
+    angles: Array,
+    centres: Array,
+    radii: Array | float,
+    visible: Array,
+    max_range: Array | float,
+) -> Array:
+    """Distance along each ray to the nearest disc that origin ``i`` can see: ``(N, R)``.
+
+    Unlike :func:`raycast_circles`, whose obstacles are the same for every origin, ``visible``
+    ``(N, M)`` is per origin: a robot does not see the box in its own gripper, while every other
+    robot does.
+
+    Args:
+        origins: ``(N, 2)`` ray origins.
+        angles: ``(N, R)`` absolute ray angles.
+        centres: ``(M, 2)`` disc centres.
+        radii: scalar or ``(M,)`` radii; may be traced.
+        visible: ``(N, M)`` bool, disc ``m`` exists for origin ``n``.
+        max_range: sensor range.
+    """
+    n, num_rays = angles.shape
+    m = centres.shape[0]
+    if m == 0:
+        return jnp.full((n, num_rays), max_range, jnp.float32)
+    fx = origins[:, 0:1] - centres[None, :, 0]
+    fy = origins[:, 1:2] - centres[None, :, 1]
+    r = jnp.broadcast_to(jnp.asarray(radii, jnp.float32), (m,))[None, :] * jnp.ones((n, 1))
+    dx, dy = _directions(angles)
+    return _ray_discs(fx, fy, r, visible, dx, dy, max_range)
+
+
 def raycast_agents(
     origins: Array,
     angles: Array,
