@@ -6,6 +6,8 @@ import copy
 from pathlib import Path
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
@@ -15,6 +17,7 @@ from stigmax.experiments import load, parse, run_experiment
 from stigmax.experiments import run as run_mod
 from stigmax.experiments.analysis import run_analysis, verdict
 from stigmax.experiments.spec import apply_quick, level_label
+from stigmax.policies.base import Policy
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ENV = {"num_agents": 4, "max_steps": 20, "grid_size": 16, "items_per_source": 4}
@@ -454,3 +457,297 @@ def test_training_eval_mode_and_threshold_parse_and_reach_the_cells(tmp_path: Pa
     table = pd.DataFrame(columns=["study"])
     report = write_report(sampled, tmp_path, table).read_text()
     assert "| t | 2 | 0: 200, 1: not reached | 1/2 | 200 |" in report
+
+
+# -------------------------------------------------------------------------------- controllers
+#: The id of a plain cell (see the test below), as committed results (runs/experiments/*/cells)
+#: name their files: the hash of the seven fields cells had before controllers existed.
+PLAIN_CELL_ID = "74b0b40fcde7bd37"
+
+
+class _Pick(Policy):
+    """Even agents act with ``first``, odd ones with ``second``: a two-module test controller."""
+
+    name = "test_pick"
+
+    def __init__(self, env: Any, first: Policy, second: Policy):
+        super().__init__(env)
+        self.first, self.second = first, second
+
+    def init_carry(self, num_agents: int) -> Any:
+        return (self.first.init_carry(num_agents), self.second.init_carry(num_agents))
+
+    def act(self, key: Any, obs: Any, carry: Any) -> tuple[Any, Any]:
+        k1, k2 = jax.random.split(key)
+        a1, c1 = self.first.act(k1, obs, carry[0])
+        a2, c2 = self.second.act(k2, obs, carry[1])
+        even = (jnp.arange(obs.shape[0]) % 2 == 0).reshape((-1,) + (1,) * (a1.ndim - 1))
+        return jnp.where(even, a1, a2), (c1, c2)
+
+
+@pytest.fixture
+def pick_registered(monkeypatch: pytest.MonkeyPatch) -> str:
+    from stigmax.policies import base, list_policies
+
+    list_policies()  # fill the table first, so only the test's entry is undone afterwards
+    monkeypatch.setitem(base._POLICIES, "test_pick", _Pick)
+    return "test_pick"
+
+
+def controller_raw(**controllers: Any) -> dict[str, Any]:
+    """Two trainings (same seeds) and the given controllers, one study over their names."""
+    config = str(ROOT / "configs/train/foraging.yaml")
+    raw = tiny_raw(
+        training={
+            "a": {"config": config, "seeds": [3, 5], "factors": {"train_pheromone": True}},
+            "b": {"config": config, "seeds": [5, 3], "set": {"algo.epochs": 2}},
+        },
+        controllers=controllers,
+    )
+    raw["studies"] = raw["studies"][:1]
+    raw["studies"][0]["factors"]["policy"] = [*controllers, "rules"]
+    raw["studies"][0]["analyses"] = []
+    return raw
+
+
+@pytest.mark.parametrize(
+    ("controller", "message"),
+    [
+        (
+            {"policy": "test_pick", "modules": {"first": "a", "second": "nobody"}},
+            r"controllers\.c\.modules\.second = 'nobody' is neither a training",
+        ),
+        (
+            {"policy": "nofactory", "modules": {"first": "a"}},
+            r"controllers\.c\.policy = 'nofactory'",
+        ),
+        ({"policy": "test_pick", "modules": {}}, r"controllers\.c\.modules is empty"),
+        ({"policy": "test_pick", "modules": {"first": "a"}, "bogus": 1}, "bogus"),
+    ],
+)
+def test_controller_errors_name_the_controller_and_field(
+    pick_registered: str, controller: dict[str, Any], message: str
+) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse(controller_raw(c=controller))
+
+
+def test_controller_names_must_be_new_and_its_trainings_share_seeds(pick_registered: str) -> None:
+    spec = {"policy": "test_pick", "modules": {"first": "a", "second": "b"}}
+    for name, kind in (("a", "a training"), ("random", "a registered policy")):
+        raw = controller_raw(**{name: spec})
+        raw["studies"][0]["factors"]["policy"] = ["rules"]
+        with pytest.raises(ValueError, match=f"controller name '{name}' is also {kind}"):
+            parse(raw)
+    raw = controller_raw(c=spec)
+    raw["training"]["b"]["seeds"] = [3]
+    with pytest.raises(ValueError, match=r"controllers\.c\.modules: .*must list the same seeds"):
+        parse(raw)
+    raw = controller_raw()
+    raw["studies"][0]["factors"]["policy"] = ["c"]
+    with pytest.raises(ValueError, match="a controller"):
+        parse(raw)
+
+
+def test_controller_cells_follow_module_seeds_and_fingerprints(pick_registered: str) -> None:
+    """One cell per shared training seed (one for a controller of registered policies), the
+    module trainings are needed, a retrained module re-keys the controller's cells only, and a
+    plain cell's identity has no controller fields (so committed cell ids stay)."""
+    from stigmax.experiments.spec import Cell
+
+    raw = controller_raw(
+        ab={"policy": "test_pick", "modules": {"first": "a", "second": "b"}}
+        | {"factors": {"search": "ppo", "transport": "ppo"}},
+        rr={"policy": "test_pick", "modules": {"first": "rules", "second": "random"}},
+    )
+    exp = parse(copy.deepcopy(raw))
+    ab = [c for c in exp.cells() if c.policy == "ab"]
+    assert [c.train_seed for c in ab] == [3, 5]
+    assert all(c.factory == "test_pick" and c.modules["second"].source == "b" for c in ab)
+    assert ab[0].trained_runs() == [("a", 3), ("b", 3)]
+    assert ab[0].modules["first"].fingerprint == exp.training["a"].fingerprint
+    (rr,) = [c for c in exp.cells() if c.policy == "rr"]
+    assert rr.train_seed is None and rr.training is not None and rr.trained_runs() == []
+    needed = sorted((t.name, s) for t, s in exp.trainings_needed())
+    assert needed == [("a", 3), ("a", 5), ("b", 3), ("b", 5)]  # no study evaluates a or b alone
+    assert exp.controllers["ab"].factors == {"search": "ppo", "transport": "ppo"}
+
+    raw["training"]["b"]["set"] = {"algo.epochs": 3}  # b retrained: ab's cells are new
+    again = parse(raw)
+    ab2 = [c for c in again.cells() if c.policy == "ab"]
+    assert {c.cell_id for c in ab}.isdisjoint(c.cell_id for c in ab2)
+    assert {c.training for c in ab}.isdisjoint(c.training for c in ab2)
+    same = {c.cell_id for c in exp.cells() if c.policy in ("rr", "rules")}
+    assert same == {c.cell_id for c in again.cells() if c.policy in ("rr", "rules")}
+
+    rules = next(c for c in exp.cells() if c.policy == "rules")
+    keys = {"policy", "train_seed", "training", "env", "overrides", "episodes", "seed"}
+    assert set(rules.as_dict()) == keys and {"factory", "modules"} <= set(ab[0].as_dict())
+    # Pinned: the id of a plain cell, as committed results (runs/experiments/*/cells) name them.
+    plain = Cell("rules", None, None, "foraging-v0", {"num_agents": 4}, 3, 0)
+    assert plain.cell_id == PLAIN_CELL_ID
+
+
+def test_a_controller_of_a_training_and_a_registered_policy_runs_end_to_end(
+    pick_registered: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On the toy cue task: a tiny training (2 seeds), a controller of it and ``random``, and one of
+    the training twice, which must play exactly like the training alone (greedy modules ignore the
+    key). Seeds of a controller share one compiled evaluator; the pickled cell (what a Ray worker
+    gets) evaluates alike."""
+    import pickle
+
+    from stigmax.core.registry import _REGISTRY, register
+    from toy_envs import CueEnv
+
+    if "cuetest-v0" not in _REGISTRY:
+        register("cuetest-v0", CueEnv, "trainer test task")
+    config = tmp_path / "cue.yaml"
+    algo = {"num_envs": 4, "rollout_len": 10, "chunk_len": 5, "epochs": 1, "hidden": 16}
+    run = {"log_every": 1, "eval_every": 2, "eval_episodes": 2, "checkpoint_every": 2}
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "env": "cuetest-v0",
+                "env_config": {"num_agents": 2, "max_steps": 4},
+                "algo": algo | {"layer_norm": False, "total_env_steps": 4 * 10 * 2},
+                "run": run,
+            }
+        )
+    )
+    raw = {
+        "name": "ctl",
+        "env": "cuetest-v0",
+        "env_config": {"num_agents": 2, "max_steps": 4},
+        "episodes": 4,
+        "training": {"cue": {"config": str(config), "seeds": [0, 1]}},
+        "controllers": {
+            "mix": {"policy": "test_pick", "modules": {"first": "cue", "second": "random"}}
+            | {"factors": {"second_module": "random"}},
+            "twice": {"policy": "test_pick", "modules": {"first": "cue", "second": "cue"}},
+        },
+        "studies": [
+            {
+                "name": "ctl",
+                "factors": {"policy": ["mix", "twice", "cue"]},
+                "metrics": ["hits"],
+                "figures": [{"kind": "bars", "metrics": ["hits"], "x": "policy"}],
+            }
+        ],
+    }
+    exp = parse(raw)
+    assert len(exp.cells()) == 2 + 2 + 2
+    monkeypatch.setattr(run_mod, "_EVALUATORS", {})
+    run_experiment(exp, tmp_path / "out", progress=False)
+    assert sum(k[0] == "controller" for k in run_mod._EVALUATORS) == 2  # mix, twice: not per seed
+    table = pd.read_csv(tmp_path / "out" / "results.csv")
+    assert len(table) == 6 * 4
+    mix = table[table.policy == "mix"]
+    assert sorted(mix.train_seed.unique()) == [0, 1]
+    assert (
+        set(mix.second_module) == {"random"}
+        and table[table.policy == "cue"].second_module.isna().all()
+    )
+    twice = table[table.policy == "twice"].sort_values(["train_seed", "episode"])
+    cue = table[table.policy == "cue"].sort_values(["train_seed", "episode"])
+    np.testing.assert_array_equal(twice.hits.to_numpy(), cue.hits.to_numpy())
+    report = (tmp_path / "out" / "report.md").read_text()
+    trained = report.split("### Trained policies")[1].split("\n\n")[1]  # controllers are not in it
+    assert "| cue |" in trained and "mix" not in trained and "twice" not in trained
+
+    cell = next(c for c in exp.cells() if c.policy == "mix" and c.train_seed == 1)
+    result = run_mod.evaluate_cell(pickle.loads(pickle.dumps(cell)), tmp_path / "out")
+    stored = run_mod.read_cell(tmp_path / "out", cell)
+    assert stored is not None and result["metrics"] == stored["metrics"]
+    assert result["cell"] == stored["cell"]
+
+
+# ------------------------------------------------------------------- events over time, NaN metrics
+def test_events_done_counts_finite_times_up_to_t() -> None:
+    from stigmax.experiments.figures import event_columns, events_done
+
+    times = [[1.0, 3.0, np.nan], [2.0, np.nan, np.nan]]
+    assert events_done(times, 2.5).mean() == 1.0  # one event by 2.5 in each episode
+    assert events_done(times, 3.0).mean() == 1.5  # the second event of episode 0 at exactly 3
+    np.testing.assert_array_equal(events_done(times, [0.0, 1.0, 9.0]), [[0, 1, 2], [0, 0, 1]])
+    frame = pd.DataFrame({"time_item_10": [1.0], "time_item_2": [1.0], "time_items": [0.0]})
+    assert event_columns(frame, "time_item") == ["time_item_2", "time_item_10"]
+    with pytest.raises(ValueError, match="no metric delivery_01"):
+        event_columns(frame, "delivery")
+
+
+def event_table() -> pd.DataFrame:
+    """Two policies, 6 episodes each: the time of up to 3 events (NaN: it did not happen)."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for policy, rate in (("fast", 1.0), ("slow", 3.0)):
+        for ep in range(6):
+            t = np.cumsum(rng.exponential(rate, 3))
+            t[t > 6.0] = np.nan  # events after the episode's end never happened
+            rows.append(
+                {"study": "s", "policy": policy, "train_seed": None, "episode": ep}
+                | {f"time_item_{k + 1:02d}": t[k] for k in range(3)}
+            )
+    return pd.DataFrame(rows)
+
+
+def test_cumulative_figure_parses_draws_and_names_bad_input(tmp_path: Path) -> None:
+    from stigmax.experiments import figures as F
+
+    frame = event_table()
+    assert frame.time_item_03.isna().any() and frame.time_item_01.notna().any()
+    path = F.cumulative(frame, "time_item", tmp_path / "c.png", "policy", "time (s)", "items")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="hue 'size' is not a column"):
+        F.cumulative(frame, "time_item", tmp_path / "d.png", "size")
+    figure = {"kind": "cumulative", "prefix": "time_item", "hue": "policy"}
+    raw = tiny_raw()
+    raw["studies"][0]["figures"] = [figure | {"xlabel": "time (s)", "ylabel": "items"}]
+    assert parse(raw).studies[0].figures[0]["prefix"] == "time_item"
+    for bad, message in (({"prefix": ""}, "needs 'prefix'"), ({"hue": "size"}, "'size' is not a")):
+        raw["studies"][0]["figures"] = [figure | bad]
+        with pytest.raises(ValueError, match=message):
+            parse(raw)
+
+
+def test_nan_metrics_survive_the_table_and_are_left_out_of_means_and_tests(tmp_path: Path) -> None:
+    """A NaN metric (an event that did not happen) goes through the cell file and results.csv as NaN;
+    bars, the means table and the tests use the episodes that have a value."""
+    from stigmax.experiments.figures import _mean_ci, bars
+    from stigmax.experiments.report import write_report
+
+    raw = tiny_raw()
+    raw["studies"] = raw["studies"][:1]
+    raw["studies"][0]["metrics"] = ["time_item_01"]
+    spec = {"test": "welch", "metric": "time_item_01", "factor": "policy", "reference": "rules"}
+    raw["studies"][0]["analyses"] = [
+        spec | {"expect": {"random": "higher"}},
+        {"test": "anova1", "metric": "time_item_01", "factor": "policy"},
+    ]
+    raw["studies"][0]["figures"] = [
+        {"kind": "bars", "metrics": ["time_item_01"], "x": "policy"},
+        {"kind": "cumulative", "prefix": "time_item", "hue": "policy"},
+    ]
+    exp = parse(raw)
+    values = {"rules": [1.0, 1.2, np.nan, 0.9, 1.1], "random": [4.0, np.nan, np.nan, 4.2, 3.9]}
+    for cell in exp.cells():
+        metrics = {"time_item_01": values[cell.policy], "coverage": [0.5] * 5}
+        run_mod.write_cell(tmp_path, cell, {"cell": cell.as_dict(), "metrics": metrics})
+    run_mod.write_table(run_mod.results_table(exp, tmp_path), tmp_path / "results.csv")
+    table = pd.read_csv(tmp_path / "results.csv")
+    assert table.time_item_01.isna().sum() == 3 and len(table) == 10
+
+    mean, half = _mean_ci(table[table.policy == "rules"].time_item_01.to_numpy())
+    assert mean == pytest.approx(1.05) and np.isfinite(half)
+    assert bars(table, ["time_item_01"], "policy", tmp_path / "b.png").is_file()
+    welch = run_analysis(table, raw["studies"][0]["analyses"][0], 0.05)
+    assert welch["missing"] == 3 and "3 episodes without a value left out" in welch["summary"]
+    assert welch["result"]["random"]["mean"] == pytest.approx(4.0333, abs=1e-3)
+    assert welch["checks"][0]["passed"]
+    dropped = table.dropna(subset=["time_item_01"])
+    anova = run_analysis(table, raw["studies"][0]["analyses"][1], 0.05)
+    assert anova["result"]["F"] == run_analysis(dropped, anova["spec"], 0.05)["result"]["F"]
+    assert np.isfinite(anova["result"]["F"])
+    report = write_report(exp, tmp_path, table).read_text()
+    assert "| rules | 5 | 1.05 [" in report and "failed" not in report
+    assert (tmp_path / "figures" / "policies_1_cumulative.png").is_file()

@@ -10,6 +10,9 @@ expectation, which the report turns into "reproduced" or "not reproduced". Expec
 * ``wilcoxon``: ``higher | lower | same`` for ``a`` against ``b`` over matched episodes.
 * ``spearman``: ``positive | negative | none``.
 * ``iqm``: no test; IQM per level across training seeds with a stratified-bootstrap 95% CI.
+
+A metric may be NaN in some episodes (the time of an event that did not happen): each test uses the
+episodes where it has a value, and says how many it left out (``missing``).
 """
 
 from __future__ import annotations
@@ -69,11 +72,11 @@ def matched_pairs(
 ) -> Any:
     """``metric`` under ``factor = a`` and ``= b`` side by side (columns ``a``, ``b``), one row per
     matched ``pair_on`` key (by default a training seed's episode, which has the same key in every
-    cell); keys present under one level only are dropped."""
+    cell); keys present under one level only, or without a value (NaN) under either, are dropped."""
     labels = frame[factor].map(level_label)
     left = frame[labels == level_label(a)].set_index(list(pair_on))[metric]
     right = frame[labels == level_label(b)].set_index(list(pair_on))[metric]
-    return left.to_frame("a").join(right.to_frame("b"), how="inner")
+    return left.to_frame("a").join(right.to_frame("b"), how="inner").dropna()
 
 
 def _groups(frame: Any, metric: str, factor: str) -> dict[str, np.ndarray]:
@@ -116,6 +119,15 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
     frame = select(frame, spec.get("where"))
     if frame.empty:
         raise ValueError(f"analysis {dict(spec)}: no rows match 'where' {spec.get('where')}")
+    if metric not in frame.columns:
+        raise ValueError(f"analysis {test}: metric {metric!r} is not a column of the results")
+    # A metric may have no value in some episodes (NaN: the time of an event that did not happen);
+    # the test is on the episodes that have one, and the summary says how many were left out.
+    finite = np.isfinite(frame[metric].to_numpy(np.float64))
+    missing = int(np.sum(~finite))
+    frame = frame[finite]
+    if frame.empty:
+        raise ValueError(f"analysis {test}: metric {metric!r} has no finite value in these rows")
     expect = spec.get("expect")
     checks: list[dict[str, Any]] = []
     if test == "anova1":
@@ -274,7 +286,10 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
         )
     else:  # pragma: no cover - the spec parser rejects unknown tests
         raise ValueError(f"unknown test {test!r}")
-    return {"spec": dict(spec), "result": result, "checks": checks, "summary": summary}
+    if missing:
+        summary += f" ({missing} episodes without a value left out)"
+    out = {"spec": dict(spec), "result": result, "checks": checks, "summary": summary}
+    return {**out, "missing": missing}
 
 
 def verdict(checks: list[dict[str, Any]]) -> str:

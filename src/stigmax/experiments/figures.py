@@ -1,13 +1,17 @@
 """Experiment figures (matplotlib, PNG): bars with CIs, metric vs an ordered factor, paired differences,
-robustness panels (bars of several metrics side by side) and training curves.
+robustness panels (bars of several metrics side by side), cumulative events over time and training
+curves.
 
 Every function takes the tidy table (or run directories) and a path, writes the PNG atomically and
-returns the path. Error bars are t-based 95% confidence intervals of the per-episode mean.
+returns the path. Error bars are t-based 95% confidence intervals of the per-episode mean. A metric
+may be NaN in some episodes (the time of an event that did not happen): means and intervals are
+over the episodes that have a value.
 """
 
 from __future__ import annotations
 
 import io
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,8 +41,13 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def _mean_ci(values: np.ndarray) -> tuple[float, float]:
+    """Mean and CI half-width of the finite values (NaN: the episode has no value)."""
     from stigmax.cli import summarize
 
+    values = np.asarray(values, np.float64)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return float("nan"), 0.0
     s = summarize(values)
     half = (s["ci95_high"] - s["ci95_low"]) / 2 if s["n"] > 1 else 0.0
     return s["mean"], half
@@ -148,6 +157,92 @@ def paired(
     ax.set_ylabel(f"Δ {_pretty(metric)} ({level_label(a)} − {level_label(b)})")
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def event_columns(frame: Any, prefix: str) -> list[str]:
+    """The table's ``PREFIX_01, PREFIX_02, ...`` columns (the time of each event), in event order.
+
+    Raises:
+        ValueError: when no column matches, naming the prefix and the metric-like columns there are.
+    """
+    pattern = re.compile(rf"{re.escape(prefix)}_(\d+)")
+    found = {c: int(m.group(1)) for c in map(str, frame.columns) if (m := pattern.fullmatch(c))}
+    if not found:
+        raise ValueError(
+            f"cumulative figure: no metric {prefix}_01, {prefix}_02, ... in the results "
+            f"(columns: {', '.join(map(str, frame.columns))})"
+        )
+    return sorted(found, key=found.__getitem__)
+
+
+def events_done(times: Any, t: Any) -> np.ndarray:
+    """How many events each episode had completed by time ``t``: per row of ``times``
+    ``(episodes, events)``, the count of finite entries ``<= t`` (NaN: the event never happened).
+
+    Returns ``(episodes,)`` for a scalar ``t``, ``(episodes, len(t))`` for a 1-D ``t``.
+    """
+    times = np.atleast_2d(np.asarray(times, np.float64))
+    t = np.asarray(t, np.float64)
+    if times.shape[0] == 0:
+        return np.zeros((0, *t.shape))
+    rows = [np.sort(row[np.isfinite(row)]) for row in times]
+    return np.stack([np.searchsorted(row, t, side="right") for row in rows]).astype(np.float64)
+
+
+def cumulative(
+    frame: Any,
+    prefix: str,
+    path: Path,
+    hue: str | None = None,
+    xlabel: str = "time",
+    ylabel: str = "events completed",
+    title: str = "",
+) -> Path:
+    """Mean count of events completed by time t (a step curve, 95% CI band) per ``hue`` level.
+
+    The events are the metrics ``PREFIX_01, PREFIX_02, ...``: per episode the time of the k-th event,
+    NaN when it did not happen. Time runs from 0 to the largest finite time in the table.
+    """
+    from scipy import stats
+
+    columns = event_columns(frame, prefix)
+    if hue is not None and hue not in frame.columns:
+        raise ValueError(
+            f"cumulative figure: hue {hue!r} is not a column "
+            f"(columns: {', '.join(map(str, frame.columns))})"
+        )
+    every = frame[columns].to_numpy(np.float64)
+    finite = every[np.isfinite(every)]
+    end = float(finite.max()) if finite.size else 1.0
+    grid = np.unique(np.concatenate([[0.0], finite[finite >= 0], [end]]))
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    for h in _levels(frame, hue) if hue else [None]:
+        part = frame if h is None else frame[frame[hue].map(level_label) == h]
+        counts = events_done(part[columns].to_numpy(np.float64), grid)
+        n = counts.shape[0]
+        mean = counts.mean(0)
+        half = (
+            stats.t.ppf(0.975, n - 1) * counts.std(0, ddof=1) / np.sqrt(n)
+            if n > 1
+            else np.zeros_like(mean)
+        )
+        label = None if h is None else f"{_pretty(hue)} {h} (n = {n})"
+        (line,) = ax.step(grid, mean, where="post", label=label)
+        ax.fill_between(
+            grid, mean - half, mean + half, step="post", alpha=0.2, color=line.get_color()
+        )
+    ax.set_xlim(0.0, end)
+    ax.set_ylim(bottom=0.0)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if hue:
+        ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
     fig.tight_layout()

@@ -39,7 +39,8 @@ def _means_table(frame: Any, study: Study) -> list[str]:
         combo = combo if isinstance(combo, tuple) else (combo,)
         cells = []
         for m in metrics:
-            s = summarize(part[m].to_numpy(np.float64))
+            values = part[m].to_numpy(np.float64)
+            s = summarize(values[np.isfinite(values)])  # NaN: no value in that episode
             cells.append(f"{_fmt(s['mean'])} [{_fmt(s['ci95_low'])}, {_fmt(s['ci95_high'])}]")
         lines.append("| " + " | ".join([*map(str, combo), str(len(part)), *cells]) + " |")
     return lines
@@ -48,8 +49,13 @@ def _means_table(frame: Any, study: Study) -> list[str]:
 def _design(exp: Experiment, study: Study, frame: Any) -> str:
     parts = [f"{F._pretty(f)} ∈ {{{', '.join(levels)}}}" for f, levels in study.factors.items()]
     cells = frame["cell"].nunique()
-    trained = [p for p in study.factors.get("policy", {}).values() if p in exp.training]
-    seeds = sorted({s for p in trained for s in exp.training[p].seeds})
+    trained = []
+    for p in study.factors.get("policy", {}).values():
+        if p in exp.training:
+            trained.append(exp.training[p])
+        elif p in exp.controllers:  # a controller's cells follow its trainings' seeds
+            trained += exp.controllers[p].trainings(exp.training)
+    seeds = sorted({s for t in trained for s in t.seeds})
     fixed = {**exp.env_config, **study.fixed}
     text = (
         f"{' × '.join(parts) or 'one condition'}; {cells} cells of {study.episodes} episodes "
@@ -75,6 +81,9 @@ def _figure(
         return F.lines(frame, metrics, fig["x"], out, fig.get("hue"), title)
     if fig["kind"] == "paired":
         return F.paired(frame, metrics[0], fig["factor"], fig["a"], fig["b"], out, title=title)
+    if fig["kind"] == "cumulative":
+        labels = {k: fig[k] for k in ("xlabel", "ylabel") if k in fig}
+        return F.cumulative(frame, fig["prefix"], out, fig.get("hue"), title=title, **labels)
     runs = {
         t: [exp.training[t].run_dir(root, s) for s in exp.training[t].seeds]
         for t in fig.get("trainings") or list(exp.training)

@@ -15,7 +15,8 @@ hash of what they compute, so editing a study reruns only the cells that changed
 
 Executors:
     ``local`` runs everything in this process, sharing compiled evaluators between cells that differ
-    only in traced values (env params, a trained policy's weights).
+    only in traced values (env params, a trained policy's or a controller's trained modules'
+    weights).
     ``ray`` sends trainings and cells to Ray workers (``ray.init(address)``: a cluster, or a local
     instance when ``address`` is None). Workers write training runs into OUT, so on a cluster OUT
     must be on a filesystem every node sees; cell results come back to this process, which writes them.
@@ -102,17 +103,83 @@ def _load_run(run_dir: str) -> Any:
     return _RUNS[run_dir]
 
 
+def _trained_module(env: Any, run_dir: str, owner: str) -> tuple[Any, Any, int | None]:
+    """``(actor, actor_params, obs_width)`` of a training run, to act in ``env``."""
+    from stigmax.policies.learned import observation_width_for
+
+    setup, ts = _load_run(run_dir)
+    want = int(setup.env.observation_space().shape[-1])
+    return setup.trainer.actor, ts.actor_params, observation_width_for(env, want, owner)
+
+
+def _evaluate_controller(cell: Cell, root: str | Path, env: Any, key: Any, params: Any) -> Any:
+    """Plays a controller's cell: each module built (a training's run as a :class:`LearnedPolicy`, a
+    registered name with ``make_policy``), then ``make_policy(cell.factory, env, **modules)``.
+
+    The trained modules' weights are traced arguments, like the learned branch's, so every training
+    seed of a controller shares one program. The key holds the env overrides (scripted modules and
+    the factory may read env params when built, as in the scripted branch) and each trained module's
+    architecture and observation width, not which training it came from.
+    """
+    import jax
+
+    from stigmax.policies import make_policy
+    from stigmax.policies.learned import LearnedPolicy
+    from stigmax.rollout import make_evaluate
+
+    assert cell.factory is not None and cell.modules is not None
+    horizon = int(params.max_steps)
+    trained: dict[str, tuple[Any, int | None, bool]] = {}  # arg -> (actor, width, deterministic)
+    weights: dict[str, Any] = {}
+    for arg, module in cell.modules.items():
+        if module.fingerprint is not None:
+            assert cell.train_seed is not None
+            run_dir = str(train_dir(root, module.source, cell.train_seed))
+            owner = f"module {arg!r} ({module.source!r}) of controller {cell.policy!r}"
+            actor, weights[arg], width = _trained_module(env, run_dir, owner)
+            trained[arg] = (actor, width, module.deterministic)
+    shape = tuple(
+        (arg, m.source)
+        if arg not in trained
+        else (arg, repr(trained[arg][0]), trained[arg][1], trained[arg][2])
+        for arg, m in cell.modules.items()
+    )
+    ckey = ("controller", cell.factory, shape, env.config, cell.episodes, horizon)
+    ckey += (json.dumps(cell.overrides, sort_keys=True, default=str),)
+    if ckey not in _EVALUATORS:
+        # Bound now: a later cell with this key differs only in the (traced) weights.
+        modules, factory, episodes = dict(cell.modules), cell.factory, cell.episodes
+
+        def run(module_params: dict[str, Any], k: Any, p: Any) -> Any:
+            built = {}
+            for arg, module in modules.items():
+                if arg in trained:
+                    actor, width, det = trained[arg]
+                    built[arg] = LearnedPolicy(
+                        env, actor, module_params[arg], deterministic=det, obs_width=width
+                    )
+                else:
+                    built[arg] = make_policy(module.source, env)
+            policy = make_policy(factory, env, **built)
+            return make_evaluate(env, policy, episodes, horizon)(k, p)
+
+        _EVALUATORS[ckey] = jax.jit(run)
+    return _EVALUATORS[ckey](weights, key, params)
+
+
 def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
     """Plays one cell's episodes; returns ``{"cell", "metrics": {name: [per episode]}, "seconds"}``.
 
-    Compiled evaluators are cached per process: every seed of a trained policy (weights traced) and
-    every env-param condition (params traced) with the same static env config share one program.
+    Compiled evaluators are cached per process: every seed of a trained policy or of a controller
+    (weights traced) and every env-param condition (params traced) with the same static env config
+    share one program. The cell holds all evaluation needs (a controller's factory and modules too),
+    so it is all a Ray worker is sent.
     """
     import jax
 
     from stigmax.core.registry import make
     from stigmax.policies import make_policy
-    from stigmax.policies.learned import LearnedPolicy, observation_width_for
+    from stigmax.policies.learned import LearnedPolicy
     from stigmax.rollout import make_evaluate
     from stigmax.train import is_run_dir
 
@@ -122,15 +189,14 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
     horizon = int(params.max_steps)
     key = jax.random.PRNGKey(cell.seed)
     run_dir = None
-    if cell.train_seed is not None:
+    if cell.factory is None and cell.train_seed is not None:
         run_dir = str(train_dir(root, cell.policy, cell.train_seed))
-    elif is_run_dir(cell.policy):
+    elif cell.factory is None and is_run_dir(cell.policy):
         run_dir = cell.policy
-    if run_dir is not None:
-        setup, ts = _load_run(run_dir)
-        want = int(setup.env.observation_space().shape[-1])
-        width = observation_width_for(env, want, f"policy {cell.policy!r}")
-        actor = setup.trainer.actor
+    if cell.factory is not None:
+        metrics = _evaluate_controller(cell, root, env, key, params)
+    elif run_dir is not None:
+        actor, actor_params, width = _trained_module(env, run_dir, f"policy {cell.policy!r}")
         # Keyed by the actor's architecture (its repr lists every field), not the training:
         # policies trained differently but shaped alike share one program.
         det = cell.deterministic
@@ -150,7 +216,7 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
                 return make_evaluate(env, policy, cell.episodes, horizon)(k, p)
 
             _EVALUATORS[ckey] = jax.jit(run)
-        metrics = _EVALUATORS[ckey](ts.actor_params, key, params)
+        metrics = _EVALUATORS[ckey](actor_params, key, params)
     else:
         # Scripted policies may read env params when built, so the key holds every override.
         ckey = ("scripted", cell.policy, json.dumps(cell.overrides, sort_keys=True, default=str))
@@ -193,7 +259,8 @@ def results_table(exp: Experiment, root: Path) -> Any:
         for f in sc.labels:
             if f not in factor_names:
                 factor_names.append(f)
-    for f in (f for t in exp.training.values() for f in t.factors):
+    tagged = [*exp.training.values(), *exp.controllers.values()]
+    for f in (f for t in tagged for f in t.factors):
         if f not in factor_names:
             factor_names.append(f)
     cache: dict[str, dict[str, Any] | None] = {}
@@ -204,8 +271,8 @@ def results_table(exp: Experiment, root: Path) -> Any:
         result = cache[cid]
         if result is None:
             continue
-        training = exp.training.get(sc.cell.policy)
-        tags = training.factors if training is not None else {}
+        owner = exp.training.get(sc.cell.policy) or exp.controllers.get(sc.cell.policy)
+        tags = owner.factors if owner is not None else {}
         metrics = result["metrics"]
         n = len(next(iter(metrics.values())))
         for ep in range(n):
@@ -304,7 +371,7 @@ def run_experiment(
     trainings = [
         (t, s)
         for t, s in exp.trainings_needed()
-        if any(c.policy == t.name and c.train_seed == s for c in todo)
+        if any((t.name, s) in c.trained_runs() for c in todo)
     ]
     print(
         f"experiment {exp.name}: {len(cells)} cells ({len(cells) - len(todo)} already done), "

@@ -16,6 +16,11 @@ An experiment is a YAML mapping (``configs/experiments/*.yaml``)::
         factors: {train_pheromone: on, curriculum: off}   # columns the results table carries
         deterministic: true              # greedy at evaluation (false: sample, as in training)
         threshold: 40                    # report the env steps to reach it (training_report)
+    controllers:                         # composite policies: a registered factory and its modules
+      ppo_ppo:
+        policy: boxes_fsm                # registered: make_policy(policy, env, **built modules)
+        modules: {search: ppo_search, transport: random}   # a training here or a registered policy
+        factors: {search: ppo, transport: random}          # columns, like a training's factors
     training_report: {eval_metric: eval/food_delivered, threshold_metric: episode/food_delivered}
     quick: {...}                         # what --quick changes (see QUICK_KEYS)
     studies:
@@ -33,9 +38,19 @@ An experiment is a YAML mapping (``configs/experiments/*.yaml``)::
         metrics: [food_delivered, pickups]
         analyses: [{test: anova1, metric: food_delivered, factor: policy, expect: significant}]
         figures: [{kind: bars, metrics: [food_delivered], x: policy}]
+        # kind cumulative: mean count of events done by time t, from per-episode metrics
+        # PREFIX_01, PREFIX_02, ... (the k-th event's time, NaN when it did not happen):
+        #   {kind: cumulative, prefix: time_item, hue: policy, xlabel: "time (s)", ylabel: items}
 
 A *cell* is one policy (one training seed of a trained one) under one set of env overrides, played for
-``episodes`` episodes from the experiment's evaluation key. Cells are identified by the hash of what
+``episodes`` episodes from the experiment's evaluation key.
+
+A *controller* is a policy assembled from modules: its ``policy`` factory is called with one keyword
+argument per module, each module built first (a training's run as a learned policy, a registered name
+with ``make_policy``). Its name is a ``policy`` level like a training's. A controller that uses
+trainings has one cell per training seed (its trainings must list the same seeds; seed k uses seed k
+of every module); one without trainings has a single cell. Its cells carry the factory and the modules
+(with their trainings' fingerprints), so retraining a module gives new cells. Cells are identified by the hash of what
 they compute, so studies that share a cell (the 30-agent cells of the swarm-size study and the paired
 30-agent study) compute it once, and a resumed experiment skips every cell already on disk.
 """
@@ -59,14 +74,15 @@ from stigmax.core import params as P
 #: Factor names that stand for an env key (anything else must be an env key or have dict levels).
 ALIASES = {"swarm_size": "num_agents", "pheromone": "pheromone_enabled"}
 TOP_KEYS = ("name", "description", "source", "env", "env_config", "seed", "episodes", "alpha")
-TOP_KEYS += ("training", "training_report", "quick", "studies")
+TOP_KEYS += ("training", "controllers", "training_report", "quick", "studies")
 TRAINING_REPORT_KEYS = ("eval_metric", "stability_metric", "drop_threshold", "threshold_metric")
 TRAINING_KEYS = ("config", "set", "seeds", "factors", "description", "deterministic", "threshold")
+CONTROLLER_KEYS = ("policy", "modules", "factors", "description")
 STUDY_KEYS = ("name", "title", "question", "finding", "factors", "fixed", "metrics", "analyses")
 STUDY_KEYS += ("figures", "episodes", "notes")
 QUICK_KEYS = ("episodes", "training_seeds", "training_set", "levels", "studies")
 TESTS = ("anova1", "anova2", "welch", "wilcoxon", "spearman", "iqm")
-FIGURE_KINDS = ("bars", "lines", "paired", "training")
+FIGURE_KINDS = ("bars", "lines", "paired", "training", "cumulative")
 ANALYSIS_KEYS = ("test", "metric", "factor", "factors", "x", "by", "where", "reference", "a", "b")
 ANALYSIS_KEYS += ("pair_on", "expect", "why", "sensitivity")
 
@@ -134,6 +150,35 @@ def train_dir(root: str | Path, name: str, seed: int) -> Path:
 
 
 @dataclasses.dataclass(frozen=True)
+class Controller:
+    """A composite policy: ``make_policy(policy, env, **{arg: built module})`` (top-level
+    ``controllers``). Each module is a training of the experiment or a registered policy name."""
+
+    name: str
+    policy: str  # the registered factory
+    modules: dict[str, str]  # factory keyword -> training name or registered policy name
+    factors: dict[str, Any]
+    description: str = ""
+
+    def trainings(self, training: Mapping[str, Training]) -> list[Training]:
+        """The experiment's trainings among the modules, in module order (each once)."""
+        names = dict.fromkeys(m for m in self.modules.values() if m in training)
+        return [training[n] for n in names]
+
+
+@dataclasses.dataclass(frozen=True)
+class Module:
+    """One module of a controller's cell: what evaluation needs to build it, and no more.
+
+    ``fingerprint`` is the training's (None: ``source`` is a registered policy), so a retrained
+    module changes the cell's id; the run is ``train_dir(root, source, cell.train_seed)``."""
+
+    source: str  # a training name or a registered policy name
+    fingerprint: str | None = None
+    deterministic: bool = True  # a trained module acts greedily (False: samples its actions)
+
+
+@dataclasses.dataclass(frozen=True)
 class Study:
     name: str
     title: str
@@ -160,6 +205,8 @@ class Cell:
     episodes: int
     seed: int
     deterministic: bool = True  # a trained policy acts greedily (False: samples its actions)
+    factory: str | None = None  # a controller's registered factory (``policy`` is its name)
+    modules: dict[str, Module] | None = None  # a controller's modules, by factory keyword
 
     @property
     def cell_id(self) -> str:
@@ -167,12 +214,25 @@ class Cell:
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
     def as_dict(self) -> dict[str, Any]:
-        """The fields that identify the cell. ``deterministic`` only when False, so cells written
-        before the field existed keep their ids (and are not recomputed)."""
+        """The fields that identify the cell. ``deterministic`` only when False, ``factory`` and
+        ``modules`` only for a controller, so cells written before those fields existed keep their
+        ids (and are not recomputed)."""
         out = dataclasses.asdict(self)
         if out["deterministic"]:
             del out["deterministic"]
+        for key in ("factory", "modules"):
+            if out[key] is None:
+                del out[key]
         return out
+
+    def trained_runs(self) -> list[tuple[str, int]]:
+        """The (training name, seed) runs this cell evaluates: its own, or its modules'."""
+        if self.train_seed is None:
+            return []
+        if self.modules is None:
+            return [(self.policy, self.train_seed)]
+        names = dict.fromkeys(m.source for m in self.modules.values() if m.fingerprint is not None)
+        return [(n, self.train_seed) for n in names]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,6 +259,7 @@ class Experiment:
     raw: dict[str, Any]
     quick: bool = False
     training_report: TrainingReport = dataclasses.field(default_factory=lambda: TrainingReport())
+    controllers: dict[str, Controller] = dataclasses.field(default_factory=dict)
 
     # -------------------------------------------------------------------------------- expansion
     def study_cells(self) -> list[StudyCell]:
@@ -221,6 +282,12 @@ class Experiment:
                         overrides[ALIASES.get(name, name)] = value
                         labels[name] = value
                 policy = "rules" if policy is None else policy
+                if policy in self.controllers:
+                    out.extend(
+                        StudyCell(study.name, cell, labels)
+                        for cell in self._controller_cells(policy, overrides, study.episodes)
+                    )
+                    continue
                 training = self.training.get(policy)
                 seeds: Sequence[int | None] = training.seeds if training else (None,)
                 fp = training.fingerprint if training else None
@@ -232,6 +299,31 @@ class Experiment:
                     out.append(StudyCell(study.name, cell, labels))
         return out
 
+    def _controller_cells(self, name: str, overrides: dict[str, Any], episodes: int) -> list[Cell]:
+        """A controller's cells: one per seed its trainings share (one cell when it has none).
+
+        The cell's ``training`` is a hash of the factory and every module with its training's
+        fingerprint: the controller's counterpart of a training's fingerprint."""
+        ctl = self.controllers[name]
+        modules = {}
+        for arg, source in ctl.modules.items():
+            t = self.training.get(source)
+            modules[arg] = Module(source, t.fingerprint, t.deterministic) if t else Module(source)
+        definition = {
+            "policy": ctl.policy,
+            "modules": {k: dataclasses.asdict(v) for k, v in modules.items()},
+        }
+        text = json.dumps(definition, sort_keys=True)
+        fp = hashlib.sha256(text.encode()).hexdigest()[:16]
+        trainings = ctl.trainings(self.training)
+        seeds: Sequence[int | None] = trainings[0].seeds if trainings else (None,)
+        return [
+            Cell(
+                name, seed, fp, self.env, overrides, episodes, self.seed, True, ctl.policy, modules
+            )
+            for seed in seeds
+        ]
+
     def cells(self) -> list[Cell]:
         """The distinct cells, first appearance first."""
         seen: dict[str, Cell] = {}
@@ -241,7 +333,7 @@ class Experiment:
 
     def trainings_needed(self) -> list[tuple[Training, int]]:
         """The (training, seed) runs some cell evaluates."""
-        used = {(c.policy, c.train_seed) for c in self.cells() if c.policy in self.training}
+        used = {run for c in self.cells() for run in c.trained_runs()}
         return [(t, s) for t in self.training.values() for s in t.seeds if (t.name, s) in used]
 
     def study(self, name: str) -> Study:
@@ -472,6 +564,7 @@ def parse(
     for tname in training:
         if tname in registered:
             raise ValueError(f"training name {tname!r} is also a registered policy; rename it")
+    controllers = _controllers(raw.get("controllers"), training, registered)
 
     studies = []
     names: set[str] = set()
@@ -489,13 +582,16 @@ def parse(
             for f, lv in _require(s.get("factors") or {}, f"{where}.factors").items()
         }
         for p in (factors.get("policy") or {}).values():
-            if p not in training and p not in registered and not is_run_dir(p):
-                raise ValueError(
-                    f"{where}: policy {p!r} is neither a training of this experiment "
-                    f"({', '.join(training) or 'none'}), a registered policy "
-                    f"({', '.join(sorted(registered))}) nor a run directory"
-                )
+            if p not in training and p not in controllers and p not in registered:
+                if not is_run_dir(p):
+                    raise ValueError(
+                        f"{where}: policy {p!r} is neither a training of this experiment "
+                        f"({', '.join(training) or 'none'}), a controller "
+                        f"({', '.join(controllers) or 'none'}), a registered policy "
+                        f"({', '.join(sorted(registered))}) nor a run directory"
+                    )
         columns = set(factors) | {f for t in training.values() for f in t.factors}
+        columns |= {f for c in controllers.values() for f in c.factors}
         analyses = tuple(
             _check_analysis(a, f"{where}.analyses[{j}]", columns)
             for j, a in enumerate(_require(s.get("analyses") or [], f"{where}.analyses", list))
@@ -533,6 +629,7 @@ def parse(
         raw=raw,
         quick=quick,
         training_report=training_report,
+        controllers=controllers,
     )
     checked: set[str] = set()
     for sc in exp.study_cells():
@@ -544,6 +641,58 @@ def parse(
             except ValueError as err:
                 raise ValueError(f"study {sc.study!r}: {err}") from None
     return exp
+
+
+def _controllers(
+    raw: Any, training: Mapping[str, Training], registered: set[str]
+) -> dict[str, Controller]:
+    """The top-level ``controllers`` section, validated against the trainings and registered
+    policies (each error names the controller and the field)."""
+    out = {}
+    for cname, c in _require(raw or {}, "controllers").items():
+        cname = str(cname)
+        where = f"controllers.{cname}"
+        _require(c, where)
+        _check_keys(c, CONTROLLER_KEYS, where)
+        if cname in training or cname in registered:
+            kind = "a training" if cname in training else "a registered policy"
+            raise ValueError(f"controller name {cname!r} is also {kind}; rename it")
+        factory = c.get("policy")
+        if factory not in registered:
+            raise ValueError(
+                f"{where}.policy = {factory!r} is not a registered policy factory "
+                f"({', '.join(sorted(registered))})"
+            )
+        modules = _require(c.get("modules"), f"{where}.modules")
+        if not modules:
+            raise ValueError(f"{where}.modules is empty; name at least one module")
+        for arg, source in modules.items():
+            if not isinstance(source, str) or (source not in training and source not in registered):
+                raise ValueError(
+                    f"{where}.modules.{arg} = {source!r} is neither a training of this experiment "
+                    f"({', '.join(training) or 'none'}) nor a registered policy "
+                    f"({', '.join(sorted(registered))})"
+                )
+        ctl = Controller(
+            cname,
+            str(factory),
+            {str(k): str(v) for k, v in modules.items()},
+            {
+                k: level_label(v)
+                for k, v in _require(c.get("factors") or {}, f"{where}.factors").items()
+            },
+            str(c.get("description", "")).strip(),
+        )
+        trained = ctl.trainings(training)
+        for t in trained[1:]:
+            if set(t.seeds) != set(trained[0].seeds):
+                raise ValueError(
+                    f"{where}.modules: trainings {trained[0].name!r} (seeds "
+                    f"{list(trained[0].seeds)}) and {t.name!r} (seeds {list(t.seeds)}) must list "
+                    "the same seeds: seed k of the controller uses seed k of every module"
+                )
+        out[cname] = ctl
+    return out
 
 
 def _check_analysis(a: Any, where: str, factors: set[str]) -> dict[str, Any]:
@@ -600,6 +749,15 @@ def _check_figure(
         raise ValueError(f"{where}: a {kind} figure needs 'x' (the factor along the axis)")
     if kind == "paired" and not all(k in fg for k in ("factor", "a", "b")):
         raise ValueError(f"{where}: a paired figure needs 'factor', 'a' and 'b' (plotted: a - b)")
+    if kind == "cumulative":
+        # Which PREFIX_NN columns exist is known once cells ran (metrics are the env's, not the
+        # study's list), so the figure checks the table; here only the spec's shape.
+        prefix = fg.get("prefix")
+        if not isinstance(prefix, str) or not prefix:
+            raise ValueError(
+                f"{where}: a cumulative figure needs 'prefix' (a word: its metrics are "
+                f"PREFIX_01, PREFIX_02, ... the time of each event), got {prefix!r}"
+            )
     return dict(fg)
 
 
