@@ -325,3 +325,15 @@ def test_bad_configuration_names_the_field() -> None:
         stigmax.make("boxes-v0", task="transport", num_agents=8, max_boxes=4, num_big_boxes=0)
     with pytest.raises(ValueError, match="task"):
         stigmax.make("boxes-v0", task="fly")
+
+
+def test_min_boxes_draws_the_box_count_per_episode() -> None:
+    env = stigmax.make("boxes-v0", num_boxes=10, num_big_boxes=2, min_boxes=1)
+    reset = jax.jit(jax.vmap(env.reset_env, in_axes=(0, None)))
+    _, s = reset(jax.random.split(jax.random.PRNGKey(0), 64), env.default_params)
+    used = np.asarray(jnp.sum(s.box_status != 3, 1))
+    big = np.asarray(jnp.sum(s.box_big & (s.box_status != 3), 1))
+    assert used.min() >= 1 and used.max() <= 10 and len(set(used.tolist())) >= 5
+    np.testing.assert_array_equal(big, np.minimum(2, used))
+    with pytest.raises(ValueError, match="min_boxes"):
+        stigmax.make("boxes-v0", num_boxes=3, min_boxes=4)

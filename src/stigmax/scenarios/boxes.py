@@ -10,7 +10,9 @@ controller's business: the document's finite-state machine with PPO, PSO or scri
 World (defaults are the document's where it gives them)
     A walled ``arena_size`` square (3 × 3 m), a nest disc of ``nest_radius`` 0.2 m at
     (``nest_x``, ``nest_y``), ``num_boxes`` of the ``max_boxes`` slots in play (10), the first
-    ``num_big_boxes`` of them big. Robots (``robot_radius`` 0.037 m, the e-puck's) start within
+    ``num_big_boxes`` of them big; with ``min_boxes`` > 0 each episode draws its count in
+    [``min_boxes``, ``num_boxes``] (a module trained on a full arena only never meets the sparse
+    one that the end of every foraging run leaves). Robots (``robot_radius`` 0.037 m, the e-puck's) start within
     ``spawn_radius`` of the nest; boxes at least ``box_min_nest_distance`` from it. With
     ``moving_boxes`` a free box drives at ``box_speed`` with a heading that diffuses
     (``box_turn_std`` rad/√s) and reflects off the walls; a gripped box stops moving. With
@@ -164,6 +166,9 @@ class BoxesParams:
     dt: float = param(0.032, lo=1e-4, hi=1.0, doc="Control step, s.")
     num_boxes: int = param(10, lo=0, hi=64, doc="Boxes in play (<= max_boxes).")
     num_big_boxes: int = param(2, lo=0, hi=64, doc="Of those, big ones (two grippers).")
+    min_boxes: int = param(
+        0, lo=0, hi=64, doc="> 0: each episode draws its box count in [min_boxes, num_boxes]."
+    )
     moving_boxes: bool = param(False, doc="Free boxes wander until gripped.")
     box_speed: float = param(0.05, lo=0.0, hi=1.0, doc="Speed of a wandering box, m/s.")
     box_turn_std: float = param(2.0, lo=0.0, hi=50.0, doc="Heading diffusion of a box, rad/√s.")
@@ -249,6 +254,11 @@ class BoxesEnv(MultiAgentEnv[BoxesState, BoxesParams]):
             raise ValueError(
                 f"{self.env_id}: 'num_boxes' = {n_box} is out of range; allowed: "
                 f"0 <= num_boxes <= max_boxes ({c.max_boxes})"
+            )
+        lo_n = params.min_boxes
+        if isinstance(lo_n, int) and isinstance(n_box, int) and lo_n > n_box:
+            raise ValueError(
+                f"{self.env_id}: 'min_boxes' = {lo_n} must not exceed 'num_boxes' = {n_box}"
             )
         if isinstance(n_big, int) and isinstance(n_box, int) and n_big > n_box:
             raise ValueError(
@@ -462,8 +472,13 @@ class BoxesEnv(MultiAgentEnv[BoxesState, BoxesParams]):
             pos, heading = self._place_carriers(grip, box_pos, heading, box_big, params)
             status = jnp.where(used, HELD, UNUSED).astype(jnp.int32)
         else:
-            box_big = slot < params.num_big_boxes
-            used = slot < params.num_boxes
+            # A drawn box count (min_boxes > 0) keeps the big ones first, as many as fit.
+            lo_n = jnp.where(params.min_boxes > 0, params.min_boxes, params.num_boxes)
+            n_used = jax.random.randint(
+                jax.random.fold_in(k_box, 2), (), lo_n, params.num_boxes + 1
+            )
+            box_big = slot < jnp.minimum(params.num_big_boxes, n_used)
+            used = slot < n_used
             radius = self._box_radius(box_big, params)
             box_pos = self._random_spots(k_box, b, jnp.max(radius), params)
             if c.task == "search":
