@@ -116,3 +116,22 @@ def test_train_rejects_bad_config_with_a_clear_message(
 def test_mission_control_is_reachable_from_the_cli(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["mission-control", "--port", "99999"]) == 2
     assert "port" in capsys.readouterr().err
+
+
+def test_run_builds_a_composite_policy_from_modules(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    args = ["run", "boxes-v0", "--policy", "boxes_fsm", "--episodes", "1", "--out", str(tmp_path)]
+    args += [
+        "--module",
+        "search=boxes_search_pso",
+        "--module",
+        "transport=boxes_transport_scripted",
+    ]
+    args += ["--set", "max_steps=5", "--set", "num_agents=2", "--set", "num_boxes=1"]
+    args += ["--set", "num_big_boxes=0"]
+    assert main(args) == 0
+    result = json.loads((tmp_path / "metrics.json").read_text())["boxes_fsm"]
+    assert result["episodes"]["path_length"][0] > 0.0
+    assert main([*args[:4], "--module", "search", "--out", str(tmp_path)]) == 2
+    assert "ARG=VALUE" in capsys.readouterr().err

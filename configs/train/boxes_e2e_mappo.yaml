@@ -24,7 +24,7 @@ algo:
   num_envs: 16
   rollout_len: 128
   chunk_len: 128          # feed-forward: no BPTT chunks
-  total_env_steps: 1228800  # 600 updates of 16 x 128 env steps
+  total_env_steps: 819200   # 400 updates of 16 x 128 env steps
   epochs: 4
   num_minibatches: 4
   gamma: 0.99

@@ -64,14 +64,24 @@ def record_video(
         return write_video(frames, path, fps=fps)
 
 
-def make_cli_policy(name: str, env: Any, sample: bool = False) -> Any:
-    """A scripted policy by name, or a trained run, greedy unless ``sample`` (``--sample``)."""
+def make_cli_policy(
+    name: str, env: Any, sample: bool = False, modules: list[str] | None = None
+) -> Any:
+    """A scripted policy by name, or a trained run, greedy unless ``sample`` (``--sample``).
+
+    ``modules`` (``--module ARG=VALUE``) are keyword arguments of a composite policy such as
+    ``boxes_fsm``: each value a registered module name or a trained run directory.
+    """
     from stigmax.policies import make_policy
     from stigmax.train import is_run_dir
 
-    return make_policy(
-        name, env, **({"deterministic": False} if sample and is_run_dir(name) else {})
-    )
+    kwargs: dict[str, Any] = {"deterministic": False} if sample and is_run_dir(name) else {}
+    for item in modules or []:
+        arg, sep, value = item.partition("=")
+        if not sep or not arg or not value:
+            raise ValueError(f"--module expects ARG=VALUE (e.g. search=runs/x), got {item!r}")
+        kwargs[arg] = value
+    return make_policy(name, env, **kwargs)
 
 
 def evaluate_policies(
@@ -82,6 +92,7 @@ def evaluate_policies(
     overrides: dict[str, Any],
     conditions: dict[str, dict[str, Any]] | None = None,
     sample: bool = False,
+    modules: list[str] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Evaluates each policy (under each named param condition) on the same episode keys."""
     import jax
@@ -93,7 +104,7 @@ def evaluate_policies(
     conditions = conditions or {"": {}}
     results: dict[str, dict[str, Any]] = {}
     for name in policies:
-        policy = make_cli_policy(name, env, sample)
+        policy = make_cli_policy(name, env, sample, modules)
         for cond, changes in conditions.items():
             params = env.replace_params(**changes)
             t0 = time.perf_counter()
@@ -136,7 +147,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     print(f"{args.env_id}: {args.policy} policy, {args.episodes} episodes, seed {args.seed}")
     results = evaluate_policies(
-        args.env_id, [args.policy], args.episodes, args.seed, overrides, sample=args.sample
+        args.env_id,
+        [args.policy],
+        args.episodes,
+        args.seed,
+        overrides,
+        sample=args.sample,
+        modules=args.module,
     )
     atomic_write_text(out / "metrics.json", json.dumps(results, indent=2))
     print(f"metrics: {out / 'metrics.json'}")
@@ -144,7 +161,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         env = stigmax.make(args.env_id, **overrides)
         path = record_video(
             env,
-            make_cli_policy(args.policy, env, args.sample),
+            make_cli_policy(args.policy, env, args.sample, args.module),
             args.seed,
             Path(args.video),
             args.video_steps or int(env.default_params.max_steps),
@@ -162,7 +179,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     from stigmax.render.viewer import Viewer
 
     env = stigmax.make(args.env_id, **parse_overrides(args.set))
-    policy = make_cli_policy(args.policy, env, args.sample)
+    policy = make_cli_policy(args.policy, env, args.sample, args.module)
     params = env.default_params
     step = jax.jit(lambda k, s, a: env.step(k, s, a, params))
     act = jax.jit(policy.act)
@@ -277,6 +294,13 @@ def _add_rollout_args(p: argparse.ArgumentParser, *, env_id: bool = True) -> Non
             "--sample",
             action="store_true",
             help="a trained policy samples its actions instead of taking the greedy one",
+        )
+        p.add_argument(
+            "--module",
+            action="append",
+            metavar="ARG=VALUE",
+            help="a module of a composite policy, e.g. --policy boxes_fsm --module "
+            "search=RUN_DIR --module transport=boxes_transport_scripted (repeatable)",
         )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="env override (repeatable)")
