@@ -130,7 +130,9 @@ def test_run_builds_a_composite_policy_from_modules(
     ]
     args += ["--set", "max_steps=5", "--set", "num_agents=2", "--set", "num_boxes=1"]
     args += ["--set", "num_big_boxes=0"]
-    assert main(args) == 0
+    video = tmp_path / "v.gif"
+    assert main([*args, "--video", str(video), "--video-steps", "4", "--video-every", "2"]) == 0
+    assert iio.imread(video).shape[0] == 3  # the reset state and steps 2 and 4
     result = json.loads((tmp_path / "metrics.json").read_text())["boxes_fsm"]
     assert result["episodes"]["path_length"][0] > 0.0
     assert main([*args[:4], "--module", "search", "--out", str(tmp_path)]) == 2

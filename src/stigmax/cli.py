@@ -44,9 +44,20 @@ def summarize(values: np.ndarray) -> dict[str, float]:
 
 
 def record_video(
-    env: Any, policy: Any, seed: int, path: Path, steps: int, fps: int = 20, params: Any = None
+    env: Any,
+    policy: Any,
+    seed: int,
+    path: Path,
+    steps: int,
+    fps: int = 20,
+    params: Any = None,
+    every: int = 1,
 ) -> Path:
-    """Rolls out one environment for ``steps`` steps and writes the frames as MP4 or GIF."""
+    """Rolls out one environment for ``steps`` steps and writes every ``every``-th state as a frame
+    of an MP4 or GIF (``every`` > 1 for scenarios with short control steps, such as boxes-v0's
+    32 ms: a frame per step would play 480 s episodes for minutes)."""
+    if every < 1:
+        raise ValueError(f"--video-every must be >= 1, got {every}")
     import jax
 
     from stigmax.render.frames import render_frame
@@ -54,7 +65,7 @@ def record_video(
     from stigmax.rollout import rollout_states
 
     states = rollout_states(env, policy, jax.random.key(seed), steps, params)
-    frames = (render_frame(env.render_scene(s, params)) for s in states)
+    frames = (render_frame(env.render_scene(s, params)) for s in states[::every])
     with warnings.catch_warnings():
         # imageio-ffmpeg starts ffmpeg with fork+exec; JAX warns about any fork, but nothing runs
         # between the fork and the exec, so the deadlock it warns of cannot happen here.
@@ -166,6 +177,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             Path(args.video),
             args.video_steps or int(env.default_params.max_steps),
             args.fps,
+            every=args.video_every,
         )
         print(f"video: {path}")
     return 0
@@ -318,7 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--out", default="runs/run")
     p.add_argument("--video", help="write a video of one episode (.mp4 or .gif)")
-    p.add_argument("--video-steps", type=int, default=0, help="frames (default: one episode)")
+    p.add_argument("--video-steps", type=int, default=0, help="steps (default: one episode)")
+    p.add_argument("--video-every", type=int, default=1, help="a frame every N steps")
     p.add_argument("--fps", type=int, default=20)
     p.set_defaults(func=cmd_run)
 

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
+from stigmax.core.kinematics import wrap_angle
 from stigmax.policies.base import Policy, register_policy
 from stigmax.scenarios.boxes import LIGHT_ANGLES, NUM_OBS, OBS, BoxesEnv
 
@@ -70,11 +71,6 @@ def checked_env(env: MultiAgentEnv, name: str) -> BoxesEnv:
             f"{width} features (unwrap observation wrappers first)"
         )
     return unwrapped
-
-
-def wrap_angle(a: Array) -> Array:
-    """``a`` wrapped to ``[−π, π)``."""
-    return (a + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
 
 
 def wheel_action(forward: Array, turn: Array, turn_scale: float) -> Array:
