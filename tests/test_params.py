@@ -162,9 +162,13 @@ def test_every_scenario_module_registers_an_id():
             i for i in ids if getattr(registry.spec(i).entry_point, "__module__", None) == module
         ]
         assert owned, f"{module} registers no env id"
-    # And nothing registered comes from a module the registry does not load.
+    # And nothing the package registers comes from a module the registry does not load. (Test
+    # modules register toy envs, e.g. cuetest-v0 from tests/toy_envs.py, in whichever worker ran
+    # them first: those are not the package's.)
     for env_id in ids:
-        assert registry.spec(env_id).entry_point.__module__ in registry._SCENARIO_MODULES
+        module = registry.spec(env_id).entry_point.__module__
+        if module.startswith("stigmax."):
+            assert module in registry._SCENARIO_MODULES, env_id
 
 
 def test_register_validates_ids(monkeypatch):

@@ -9,7 +9,6 @@ actions (``learning_starts``), later ones learn.
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import distrax
 import jax
@@ -29,7 +28,7 @@ from stigmax.algos.sac import (
     sac_policy,
     temperature_loss,
 )
-from toy_envs import CueEnv, ReachEnv
+from toy_envs import CueEnv, ReachEnv, train_in_chunks
 
 ENV = dict(num_agents=3, dead_agents=1, max_steps=20, reach_radius=0.1)
 CONFIG = dict(
@@ -54,15 +53,7 @@ CHUNKS = 12
 def trained():
     """12 chunks of 25 updates on the reach task (3 slots, slot 0 dead), every state kept."""
     env = ReachEnv(**ENV)
-    trainer = SAC(env, make_config(CONFIG))
-    run = jax.jit(trainer.run, static_argnums=1)
-    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    states, metrics = [ts], []
-    for _ in range(CHUNKS):
-        ts, m = run(ts, CHUNK)
-        states.append(ts)
-        metrics.append(jax.device_get(m))
-    return SimpleNamespace(env=env, trainer=trainer, run=run, states=states, metrics=metrics)
+    return train_in_chunks(env, SAC(env, make_config(CONFIG)), CHUNKS, CHUNK)
 
 
 @pytest.fixture(scope="module")

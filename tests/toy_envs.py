@@ -189,3 +189,19 @@ class ReachEnv(MultiAgentEnv):
 
     def action_space(self, params=None):
         return Box(-1.0, 1.0, (2,))
+
+
+def train_in_chunks(env: MultiAgentEnv, trainer: Any, chunks: int, chunk: int) -> Any:
+    """Runs an off-policy trainer (SAC, DDPG) for ``chunks`` jitted chunks of ``chunk`` updates,
+    keeping every state: ``SimpleNamespace(env, trainer, run, states, metrics)``, the shared
+    fixture of their learning tests."""
+    from types import SimpleNamespace
+
+    run = jax.jit(trainer.run, static_argnums=1)
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    states, metrics = [ts], []
+    for _ in range(chunks):
+        ts, m = run(ts, chunk)
+        states.append(ts)
+        metrics.append(jax.device_get(m))
+    return SimpleNamespace(env=env, trainer=trainer, run=run, states=states, metrics=metrics)

@@ -3,9 +3,10 @@
 A train config is a YAML mapping, every key validated::
 
     env: foraging-v0            # registered env id
-    algorithm: mappo            # mappo (MAPPO/IPPO, stigmax.algos.mappo) or sac (stigmax.algos.sac)
+    algorithm: mappo            # mappo (MAPPO/IPPO, stigmax.algos.mappo), sac (stigmax.algos.sac)
+                                #   or ddpg (stigmax.algos.ddpg)
     env_config: {...}           # make(env, **env_config): static config and default params
-    algo: {...}                 # the algorithm's config overrides (MAPPOConfig or SACConfig)
+    algo: {...}                 # the algorithm's config overrides (MAPPOConfig, SACConfig, DDPGConfig)
     curriculum: {window, stages: [{name, params, metric, threshold, budget}, ...]}   # optional
     run: {...}                  # RunConfig below: seed, logging, evaluation, checkpoints
 
@@ -15,7 +16,8 @@ resolved ``config.yaml``, ``metrics.jsonl`` (one line per logged chunk of update
 lines), TensorBoard events under ``tb/`` and orbax checkpoints under ``checkpoints/``. Checkpoints hold
 the algorithm's whole train state (:class:`stigmax.algos.mappo.TrainState`: params, optimiser states,
 value-normaliser moments, env states, hidden states, PRNG key, counters, curriculum position;
-:class:`stigmax.algos.sac.TrainState` adds target critics, the temperature and the replay buffer), so
+:class:`stigmax.algos.sac.TrainState` adds target critics, the temperature and the replay buffer,
+:class:`stigmax.algos.ddpg.TrainState` target actor and critic and the buffer), so
 ``--resume`` continues exactly:
 ``N`` updates straight and ``N/2`` + resume + ``N/2`` give bit-identical parameters.
 
@@ -39,7 +41,7 @@ import numpy as np
 import yaml
 
 from stigmax.algos import curriculum as cur
-from stigmax.algos import mappo, sac
+from stigmax.algos import ddpg, mappo, sac
 from stigmax.core import params as P
 from stigmax.core.env import MultiAgentEnv
 from stigmax.core.registry import make
@@ -49,11 +51,12 @@ CHECKPOINT_DIR = "checkpoints"
 SECTIONS = ("env", "algorithm", "env_config", "algo", "curriculum", "run")
 VALUE_SECTIONS = ("env", "algorithm")  # top-level keys that take a plain value, not a mapping
 
-Trainer = mappo.MAPPO | sac.SAC
-TrainState = mappo.TrainState | sac.TrainState
+Trainer = mappo.MAPPO | sac.SAC | ddpg.DDPG
+TrainState = mappo.TrainState | sac.TrainState | ddpg.TrainState
 ALGORITHMS: dict[str, tuple[type, Any]] = {
     "mappo": (mappo.MAPPO, mappo.make_config),
     "sac": (sac.SAC, sac.make_config),
+    "ddpg": (ddpg.DDPG, ddpg.make_config),
 }
 """``algorithm`` name -> (trainer class, config builder from overrides)."""
 
@@ -235,7 +238,7 @@ def _check_carry_shapes(phases: list[Phase]) -> None:
     """Every phase switch carries the learning state over, so its shapes must agree between phases.
 
     Observation widths are checked above; what else can differ is the critic's input (a global
-    state that grows with the agent slots) and, for SAC, the replay buffer's rows.
+    state that grows with the agent slots) and, for SAC and DDPG, the replay buffer's rows.
     """
     if len(phases) < 2:
         return
@@ -259,7 +262,8 @@ def transfer(old: TrainState, trainer: Trainer) -> TrainState:
     """The first state of a new phase: fresh envs and hidden states, the old phase's learning state.
 
     The trainer's ``CARRIED_FIELDS`` (parameters, optimiser states, value-normaliser moments; for SAC
-    also target critics, temperature and the replay buffer) and the counters carry over; the
+    also target critics, temperature and the replay buffer; for DDPG target actor and critic and
+    the buffer) and the counters carry over; the
     curriculum restarts at the phase's first stage. Deterministic in ``old`` (its key seeds the new
     environments), so a resumed run switches phases exactly as a straight one.
     """

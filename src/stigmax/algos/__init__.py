@@ -1,9 +1,9 @@
 """Training algorithms: ``ppo_core`` holds the pieces every PPO-family trainer shares, ``mappo`` the
 recurrent MAPPO/IPPO trainer, ``curriculum`` its stages and phases, ``sac`` multi-agent Soft
-Actor-Critic for continuous actions.
+Actor-Critic for continuous actions, ``ddpg`` multi-agent DDPG, ``offpolicy`` what those two share.
 
-The SAC names are imported on first use (``from stigmax.algos import SAC``), so importing ``ppo_core``
-through this package does not pull in the networks and the trainer."""
+The SAC and DDPG names are imported on first use (``from stigmax.algos import SAC``), so importing
+``ppo_core`` through this package does not pull in the networks and the trainers."""
 
 from typing import Any
 
@@ -33,9 +33,13 @@ _SAC_NAMES = (
     "polyak",
     "sac_policy",
 )
+_DDPG_NAMES = ("DDPG", "DDPGConfig", "DeterministicActor", "ddpg_policy")
 
 __all__ = [
+    "DDPG",
     "SAC",
+    "DDPGConfig",
+    "DeterministicActor",
     "LossInfo",
     "ReplayBuffer",
     "RunningMoments",
@@ -46,6 +50,7 @@ __all__ = [
     "ValueNormalizer",
     "chunk_sequences",
     "chunk_start_carries",
+    "ddpg_policy",
     "gae",
     "huber",
     "make_optimizer",
@@ -60,9 +65,14 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    """The SAC names, from :mod:`stigmax.algos.sac`, on first use."""
+    """The SAC and DDPG names, from :mod:`stigmax.algos.sac` and :mod:`stigmax.algos.ddpg`, on first
+    use."""
     if name in _SAC_NAMES:
         from stigmax.algos import sac
 
         return getattr(sac, name)
+    if name in _DDPG_NAMES:
+        from stigmax.algos import ddpg
+
+        return getattr(ddpg, name)
     raise AttributeError(f"module 'stigmax.algos' has no attribute {name!r}")

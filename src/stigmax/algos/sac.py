@@ -53,6 +53,9 @@ gradient steps per env step (102 for 64 arenas of 16 drones): set ``updates_per_
 efficiency for wall time. The buffer is part of the train state, so checkpoints hold it (about
 ``buffer_size · (2·F + A + 3) · 4`` bytes, plus ``2·G`` per row for a global critic). Not provided:
 multi-device sharding, recurrent actors and running observation normalisation.
+
+The replay buffer, the critics' networks, Polyak averaging and the collection/update loop are
+:mod:`stigmax.algos.offpolicy`'s, shared with :mod:`stigmax.algos.ddpg` (re-exported here).
 """
 
 from __future__ import annotations
@@ -65,16 +68,31 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
 from stigmax.algos import curriculum as cur
+from stigmax.algos.offpolicy import (
+    FeedForwardActor,
+    OffPolicyConfig,
+    OffPolicyTrainer,
+    QNetwork,
+    ReplayBuffer,
+    RunnerState,
+    TwinQ,
+    apply_grads,
+    box_bounds,
+    learned_policy,
+    make_offpolicy_config,
+    make_train_fn,
+    mlp_torso,
+    network_kwargs,
+    polyak,
+)
 from stigmax.algos.ppo_core import masked_mean
 from stigmax.core import params as P
-from stigmax.core.env import MultiAgentEnv, next_global_state
-from stigmax.core.spaces import Box
-from stigmax.nets.core import MLP, POLICY_GAIN, VALUE_GAIN, kernel_initializer
+from stigmax.core.env import MultiAgentEnv
+from stigmax.nets.core import POLICY_GAIN, kernel_initializer
 
 Array = jax.Array
 PyTree = Any
@@ -85,8 +103,9 @@ _LOG_2 = math.log(2.0)
 
 # ------------------------------------------------------------------------------------------ config
 @dataclasses.dataclass(frozen=True)
-class SACConfig:
-    """Hyper-parameters, validated by :func:`make_config`.
+class SACConfig(OffPolicyConfig):
+    """Hyper-parameters, validated by :func:`make_config`; the shared fields are
+    :class:`stigmax.algos.offpolicy.OffPolicyConfig`'s, whose defaults are SAC's.
 
     Where the defaults come from. The document (``shared/seeds/003_...``: appendix A, table A1; section
     5.10, fig. 5.11, the ML-Agents SAC trainer file; section 5.8.2) gives: ``batch_size`` 256,
@@ -105,43 +124,6 @@ class SACConfig:
     ``num_envs``, ``total_env_steps``, ``critic_input``, ``layer_norm`` and ``kernel_init``.
     """
 
-    num_envs: int = P.param(16, lo=1, hi=1 << 16, doc="Parallel environments.")
-    total_env_steps: int = P.param(
-        1_000_000, lo=1, hi=1 << 40, doc="Environment steps to train (summed over environments)."
-    )
-    buffer_size: int = P.param(
-        100_000,
-        lo=1,
-        hi=1 << 30,
-        doc="Replay capacity in agent transitions (rows); the oldest rows are overwritten.",
-    )
-    batch_size: int = P.param(256, lo=1, hi=1 << 20, doc="Rows per gradient step.")
-    learning_starts: int = P.param(
-        5_000,
-        lo=0,
-        hi=2**31 - 1,
-        doc="Env steps (summed over envs) of uniform random actions before the first gradient step.",
-    )
-    agent_steps_per_update: float = P.param(
-        10.0,
-        lo=1e-3,
-        hi=1e9,
-        doc="Agent transitions collected per gradient step (ML-Agents' steps_per_update); sets "
-        "updates_per_step = round(num_envs x agents / this), at least 1, when that is 0.",
-    )
-    updates_per_step: int = P.param(
-        0,
-        lo=0,
-        hi=100_000,
-        doc="Gradient steps per step of all envs; 0 = derived from agent_steps_per_update.",
-    )
-    gamma: float = P.param(0.99, lo=0.0, hi=1.0, doc="Discount.")
-    tau: float = P.param(0.005, lo=0.0, hi=1.0, doc="Polyak rate of the target critics.")
-    target_update_every: int = P.param(
-        1, lo=1, hi=100_000, doc="Gradient steps between Polyak updates."
-    )
-    actor_lr: float = P.param(3e-4, lo=0.0, hi=1.0, doc="Actor Adam learning rate.")
-    critic_lr: float = P.param(3e-4, lo=0.0, hi=1.0, doc="Critic Adam learning rate.")
     alpha_lr: float = P.param(3e-4, lo=0.0, hi=1.0, doc="Temperature (log alpha) learning rate.")
     init_alpha: float = P.param(1e-2, lo=1e-8, hi=1e4, doc="Initial (or fixed) temperature.")
     autotune_alpha: bool = P.param(
@@ -150,30 +132,8 @@ class SACConfig:
     target_entropy_scale: float = P.param(
         -1.0, lo=-100.0, hi=100.0, doc="Target entropy per action dimension (target = this x dim)."
     )
-    adam_eps: float = P.param(1e-8, lo=0.0, hi=1.0, doc="Adam epsilon.")
-    max_grad_norm: float = P.param(
-        0.0, lo=0.0, hi=1e6, doc="Global gradient-norm clip per network; 0 = none."
-    )
-    hidden: str = P.param(
-        "256,128,64", doc="Hidden widths of actor and critic MLPs, comma-separated (or a list)."
-    )
-    activation: str = P.param(
-        "relu", choices=("relu", "tanh", "elu", "gelu"), doc="MLP activation."
-    )
-    layer_norm: bool = P.param(False, doc="LayerNorm on the input and after each hidden layer.")
-    kernel_init: str = P.param(
-        "uniform",
-        choices=("uniform", "orthogonal"),
-        doc="uniform = U(+-1/sqrt(fan_in)), PyTorch's Linear default that SB3 and CleanRL SAC use; "
-        "orthogonal = the MAPPO networks' init (stigmax.nets.core: ReLU gain, heads 0.01 and 1).",
-    )
     log_std_min: float = P.param(-5.0, lo=-20.0, hi=10.0, doc="Lower bound of the log-std.")
     log_std_max: float = P.param(2.0, lo=-20.0, hi=10.0, doc="Upper bound of the log-std.")
-    critic_input: str = P.param(
-        "local",
-        choices=("local", "global"),
-        doc="local = Q(obs, action); global = Q(global state, obs, action) (centralised critic).",
-    )
 
     @property
     def hidden_sizes(self) -> tuple[int, ...]:
@@ -183,21 +143,11 @@ class SACConfig:
 
 def make_config(overrides: Mapping[str, Any] | None = None) -> SACConfig:
     """A validated :class:`SACConfig`; unknown keys and bad values raise naming the field."""
-    overrides = dict(overrides or {})
-    if isinstance(overrides.get("hidden"), (list, tuple)):
-        overrides["hidden"] = ",".join(str(h) for h in overrides["hidden"])
-    cfg = P.apply(SACConfig(), overrides, "sac")
-    hidden = P.parse_widths(cfg.hidden, "sac")
-    cfg = dataclasses.replace(cfg, hidden=",".join(str(h) for h in hidden))
+    cfg = make_offpolicy_config(SACConfig(), overrides, "sac")
     if cfg.log_std_min >= cfg.log_std_max:
         raise ValueError(
             f"sac: 'log_std_min' = {cfg.log_std_min} must be below 'log_std_max' = "
             f"{cfg.log_std_max}"
-        )
-    if cfg.batch_size > cfg.buffer_size:
-        raise ValueError(
-            f"sac: 'batch_size' = {cfg.batch_size} must not exceed 'buffer_size' = "
-            f"{cfg.buffer_size}"
         )
     return cfg
 
@@ -267,7 +217,7 @@ class TanhNormal:
         return self._center + self._half * jnp.tanh(self.mean)
 
 
-class SquashedGaussianActor(nn.Module):
+class SquashedGaussianActor(FeedForwardActor):
     """MLP → mean and log-std heads → :class:`TanhNormal` on the Box; one network for all agents.
 
     The log-std is soft-clipped, ``log_std_min + ½ (max − min)(tanh(raw) + 1)``, so it stays in range
@@ -302,13 +252,7 @@ class SquashedGaussianActor(nn.Module):
     kernel_init: str = "uniform"
 
     def setup(self) -> None:
-        self.torso = MLP(
-            tuple(self.hidden),
-            self.activation,
-            layer_norm=self.layer_norm,
-            input_norm=self.layer_norm,
-            kernel_init=self.kernel_init,
-        )
+        self.torso = mlp_torso(self.hidden, self.activation, self.layer_norm, self.kernel_init)
         head = dict(
             kernel_init=kernel_initializer(self.kernel_init, POLICY_GAIN),
             bias_init=nn.initializers.zeros,
@@ -330,107 +274,11 @@ class SquashedGaussianActor(nn.Module):
             high=jnp.asarray(self.high, jnp.float32),
         )
 
-    def __call__(self, carry: Array, obs: Array, resets: Array) -> tuple[Array, TanhNormal]:
-        """Sequence form ``(carry, obs (T, B, F), resets) -> (carry, dist (T, B))``; no memory."""
-        return carry, self.dist(obs)
-
-    def step(self, carry: Array, obs: Array, reset: Array) -> tuple[Array, TanhNormal]:
-        """``carry (B, 0), obs (B, F), reset (B,) -> (carry, dist (B,))``."""
-        return carry, self.dist(obs)
-
-    def initialize_carry(self, batch: int) -> Array:
-        """The empty ``(batch, 0)`` carry of a feed-forward actor."""
-        return jnp.zeros((batch, 0), jnp.float32)
-
-
-class QNetwork(nn.Module):
-    """One Q-function: MLP on the concatenated input → linear head: ``(..., D) -> (...)``."""
-
-    hidden: Sequence[int] = (256, 128, 64)
-    activation: str = "relu"
-    layer_norm: bool = False
-    kernel_init: str = "uniform"
-
-    @nn.compact
-    def __call__(self, x: Array) -> Array:
-        h = MLP(
-            tuple(self.hidden),
-            self.activation,
-            layer_norm=self.layer_norm,
-            input_norm=self.layer_norm,
-            kernel_init=self.kernel_init,
-        )(x)
-        q = nn.Dense(
-            1,
-            kernel_init=kernel_initializer(self.kernel_init, VALUE_GAIN),
-            bias_init=nn.initializers.zeros,
-        )(h)
-        return q[..., 0]
-
-
-class TwinQ(nn.Module):
-    """``num_qs`` independently initialised :class:`QNetwork` s: ``(inputs (..., D), action (..., A))
-    -> (num_qs, ...)``.
-
-    Written as separate submodules (``q_0``, ``q_1``, ...) rather than ``nn.vmap`` over one: the lifted
-    init compiled about 3x slower on CPU, and at these widths the two matmuls cost the same as one
-    batched one.
-    """
-
-    hidden: Sequence[int] = (256, 128, 64)
-    activation: str = "relu"
-    layer_norm: bool = False
-    kernel_init: str = "uniform"
-    num_qs: int = 2
-
-    @nn.compact
-    def __call__(self, inputs: Array, action: Array) -> Array:
-        x = jnp.concatenate([inputs, action], axis=-1)
-        return jnp.stack(
-            [
-                QNetwork(
-                    tuple(self.hidden),
-                    self.activation,
-                    self.layer_norm,
-                    self.kernel_init,
-                    name=f"q_{i}",
-                )(x)
-                for i in range(self.num_qs)
-            ]
-        )
-
-
-def box_bounds(env: MultiAgentEnv) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """The finite ``(low, high)`` of a 1-D Box action space, as tuples.
-
-    Raises:
-        ValueError: for a non-Box space, a Box that is not 1-D, or one with infinite or empty bounds.
-    """
-    space = env.action_space()
-    if not isinstance(space, Box) or len(space.shape) != 1:
-        raise ValueError(
-            f"SAC needs a 1-D Box action space; {env.env_id} has {space!r} (use MAPPO for "
-            f"Discrete and MultiDiscrete actions)"
-        )
-    low = np.broadcast_to(np.asarray(space.low, np.float32), space.shape)
-    high = np.broadcast_to(np.asarray(space.high, np.float32), space.shape)
-    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low)):
-        raise ValueError(
-            f"SAC squashes actions into the Box, so its bounds must be finite with high > low; "
-            f"{env.env_id} has low={low.tolist()}, high={high.tolist()}"
-        )
-    return tuple(float(x) for x in low), tuple(float(x) for x in high)
-
 
 def default_networks(env: MultiAgentEnv, config: SACConfig) -> tuple[nn.Module, nn.Module]:
     """The actor and twin critic for ``env``'s Box and ``config``'s sizes."""
     low, high = box_bounds(env)
-    kwargs = dict(
-        hidden=config.hidden_sizes,
-        activation=config.activation,
-        layer_norm=config.layer_norm,
-        kernel_init=config.kernel_init,
-    )
+    kwargs = network_kwargs(config)
     actor = SquashedGaussianActor(
         action_dim=len(low),
         low=low,
@@ -442,11 +290,6 @@ def default_networks(env: MultiAgentEnv, config: SACConfig) -> tuple[nn.Module, 
     return actor, TwinQ(**kwargs)
 
 
-def polyak(online: PyTree, target: PyTree, tau: float | Array) -> PyTree:
-    """``tau · online + (1 − tau) · target``, leaf by leaf (``tau = 1`` copies ``online``)."""
-    return jax.tree_util.tree_map(lambda o, t: tau * o + (1.0 - tau) * t, online, target)
-
-
 def temperature_loss(
     log_alpha: Array, log_prob: Array, mask: Array, target_entropy: float | Array
 ) -> Array:
@@ -455,67 +298,7 @@ def temperature_loss(
     return -log_alpha * masked_mean(jax.lax.stop_gradient(log_prob) + target_entropy, mask)
 
 
-# ------------------------------------------------------------------------------------------ replay
-@struct.dataclass
-class ReplayBuffer:
-    """A fixed-capacity ring buffer of transitions, as one pytree (checkpointable, jittable).
-
-    ``data`` maps field names to arrays ``(capacity, ...)``. :meth:`add` writes a batch of rows at
-    ``ptr`` (wrapping around, overwriting the oldest rows once full); :meth:`sample` draws rows
-    uniformly, with replacement, among the ``size`` filled ones.
-    """
-
-    data: dict[str, Array]
-    ptr: Array  # () int32 next row to write
-    size: Array  # () int32 rows filled, at most capacity
-
-    @classmethod
-    def create(cls, capacity: int, example: Mapping[str, Any]) -> ReplayBuffer:
-        """An empty buffer whose rows have the shapes and dtypes of ``example`` (one row, no batch)."""
-        data = {
-            k: jnp.zeros((capacity, *jnp.shape(v)), jnp.asarray(v).dtype)
-            for k, v in example.items()
-        }
-        return cls(data=data, ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
-
-    @property
-    def capacity(self) -> int:
-        return int(next(iter(self.data.values())).shape[0])
-
-    def add(self, rows: Mapping[str, Array]) -> ReplayBuffer:
-        """Writes ``rows`` (every leaf ``(n, ...)``, ``n <= capacity``) after the newest row."""
-        n = int(next(iter(rows.values())).shape[0])
-        cap = self.capacity
-        if n > cap:
-            raise ValueError(
-                f"replay buffer: one insert of {n} rows exceeds the capacity {cap}; raise "
-                f"'buffer_size' to at least num_envs x num_agents"
-            )
-        idx = (self.ptr + jnp.arange(n, dtype=jnp.int32)) % cap
-        data = {k: v.at[idx].set(jnp.asarray(rows[k], v.dtype)) for k, v in self.data.items()}
-        return self.replace(
-            data=data, ptr=(self.ptr + n) % cap, size=jnp.minimum(self.size + n, cap)
-        )
-
-    def sample(self, key: Array, batch_size: int) -> dict[str, Array]:
-        """``batch_size`` rows drawn uniformly among the filled ones (row 0 while empty)."""
-        idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(self.size, 1))
-        return {k: jnp.take(v, idx, axis=0) for k, v in self.data.items()}
-
-
 # ------------------------------------------------------------------------------------------ state
-@struct.dataclass
-class RunnerState:
-    """The environments between steps."""
-
-    env_state: Any  # batched env state, leaves (E, ...)
-    obs: Array  # (E, N, F)
-    # (E, N, G) global state of `obs` for a global critic; None for a local one (orbax cannot save the
-    # zero-size arrays an empty placeholder would be).
-    state: Array | None
-    ep_return: Array  # (E,) float32 return so far of the running episode
-
-
 @struct.dataclass
 class TrainState:
     """The whole training state: checkpointing it and restoring it resumes training exactly."""
@@ -561,23 +344,16 @@ LEARN_METRICS = (
 )
 
 
-def _adam(lr: float, config: SACConfig) -> optax.GradientTransformation:
-    tx = optax.adam(lr, eps=config.adam_eps)
-    if config.max_grad_norm > 0:
-        tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), tx)
-    return tx
-
-
 # ------------------------------------------------------------------------------------------ trainer
-class SAC:
+class SAC(OffPolicyTrainer):
     """A multi-agent SAC trainer for one env, config, curriculum and pair of networks.
 
     ``init(key)`` builds a :class:`TrainState`; ``update(state)`` steps every env once, stores the
     transitions and runs the gradient steps; ``run(state, n)`` runs ``n`` updates in one ``lax.scan``
     (``train`` is the same); :func:`make_train` wraps them into one pure ``train(key)``. All jittable.
-    The attributes the training runner reads (``steps_per_update``, ``num_updates``, ``num_agents``,
-    ``tables``, ``stage_params``, ``actor``, ``metric_names``) mean what they mean on
-    :class:`stigmax.algos.mappo.MAPPO`.
+    The loop is :class:`stigmax.algos.offpolicy.OffPolicyTrainer`'s; the attributes the training
+    runner reads (``steps_per_update``, ``num_updates``, ``num_agents``, ``tables``, ``stage_params``,
+    ``actor``, ``metric_names``) mean what they mean on :class:`stigmax.algos.mappo.MAPPO`.
 
     Args:
         env: an env with a 1-D, bounded Box action space.
@@ -588,6 +364,11 @@ class SAC:
             distribution with ``sample_and_log_prob``).
         critic: critic module, ``(inputs, action) -> (num_qs, ...)``.
     """
+
+    NAME = "sac"
+    LEARNER_FIELDS = LEARNER_FIELDS
+    LEARN_METRICS = LEARN_METRICS
+    state_cls = TrainState
 
     CARRIED_FIELDS = (*LEARNER_FIELDS, "buffer")
     """The :class:`TrainState` fields a curriculum phase switch keeps (``stigmax.train.transfer``):
@@ -601,106 +382,23 @@ class SAC:
         actor: nn.Module | None = None,
         critic: nn.Module | None = None,
     ):
-        self.env = env
-        self.config = config = config or SACConfig()
-        default_actor, default_critic = default_networks(env, config)
-        self.actor = actor if actor is not None else default_actor
-        self.critic = critic if critic is not None else default_critic
-        self.num_agents = env.num_agents
-        self.action_dim = len(box_bounds(env)[0])
-        self.batch = config.num_envs * env.num_agents
-        if self.batch > config.buffer_size:
-            raise ValueError(
-                f"sac: 'buffer_size' = {config.buffer_size} must hold one step of every env: at "
-                f"least num_envs x agents = {self.batch}"
-            )
-        self.updates_per_step = config.updates_per_step or max(
-            1, round(self.batch / config.agent_steps_per_update)
-        )
-        self.steps_per_update = config.num_envs  # env steps per update, as MAPPO counts them
-        self.num_updates = max(1, config.total_env_steps // self.steps_per_update)
+        config = config or SACConfig()
+        super().__init__(env, config, curriculum, actor, critic)
         self.target_entropy = float(config.target_entropy_scale * self.action_dim)
-        self.curriculum = curriculum or cur.Curriculum.single()
-        if len(cur.split_phases(self.curriculum)) > 1:
-            raise ValueError(
-                "this curriculum changes env_config or num_envs between stages (several phases); "
-                "one trainer runs one phase: give each phase its own SAC"
-            )
-        self.metric_names = self._metric_names()
-        self.tables = cur.compile_curriculum(self.curriculum, env, self.metric_names)
-        self.actor_tx = _adam(config.actor_lr, config)
-        self.critic_tx = _adam(config.critic_lr, config)
         self.alpha_tx = optax.adam(config.alpha_lr, eps=config.adam_eps)
 
-    # ---------------------------------------------------------------- helpers
-    def _metric_names(self) -> tuple[str, ...]:
-        key = jax.random.PRNGKey(0)
-        _obs, state = jax.eval_shape(self.env.reset, key)
-        actions = jax.eval_shape(lambda: self.env.action_space().sample(key, self.num_agents))
-        info = jax.eval_shape(self.env.step, key, state, actions)[5]
-        return (*sorted(info["metrics"]), cur.RETURN_METRIC)
+    def default_networks(
+        self, env: MultiAgentEnv, config: SACConfig
+    ) -> tuple[nn.Module, nn.Module]:
+        return default_networks(env, config)
 
-    def stage_params(self, stage: Array) -> Any:
-        """The env params of a curriculum stage (traced)."""
-        return self.tables.stage_params(stage)
-
-    def _global(self) -> bool:
-        return self.config.critic_input == "global"
-
-    def _state_of(self, obs: Array, env_state: Any, params: Any) -> Array | None:
-        """The critic's extra input for ``obs`` ``(E, N, F)``: the global state, or None."""
-        if not self._global():
-            return None
-        return jax.vmap(self.env.global_state, in_axes=(0, None))(env_state, params)
-
-    def _flat(self, x: Array) -> Array:
-        return x.reshape((self.batch, *x.shape[2:]))
-
-    def critic_inputs(self, obs: Array, state: Array | None) -> Array:
-        """What the critics read besides the action: ``obs``, or ``state ⊕ obs`` (global critic)."""
-        return jnp.concatenate([state, obs], axis=-1) if self._global() else obs
-
-    def policy(self, actor_params: PyTree, deterministic: bool = True) -> Any:
-        """The trained actor as a :class:`stigmax.policies.base.Policy` (greedy ``tanh(mean)`` by
-        default), for :func:`stigmax.rollout.evaluate`, rendering and export."""
-        from stigmax.policies.learned import LearnedPolicy
-
-        return LearnedPolicy(self.env, self.actor, actor_params, deterministic)
-
-    # ---------------------------------------------------------------- init
-    def _fresh_runner(self, key: Array, params: Any) -> RunnerState:
-        e = self.config.num_envs
-        obs, env_state = self.env.reset_batch(jax.random.split(key, e), params)
-        return RunnerState(
-            env_state=env_state,
-            obs=obs,
-            state=self._state_of(obs, env_state, params),
-            ep_return=jnp.zeros((e,), jnp.float32),
-        )
-
-    def init(self, key: Array) -> TrainState:
-        """A fresh state: initialised networks (targets = online), optimisers, empty buffer, stage 0."""
-        cfg = self.config
-        k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
-        params = self.stage_params(jnp.zeros((), jnp.int32))
-        runner = self._fresh_runner(k_env, params)
-        obs = self._flat(runner.obs)
-        state = self._flat(runner.state) if self._global() else None
-        action = jnp.zeros((self.batch, self.action_dim), jnp.float32)
+    def init_learner(
+        self, k_actor: Array, k_critic: Array, obs: Array, inputs: Array, action: Array
+    ) -> dict[str, Any]:
         actor_params = self.actor.init(k_actor, obs, method="dist")
-        critic_params = self.critic.init(k_critic, self.critic_inputs(obs, state), action)
-        log_alpha = jnp.asarray(math.log(cfg.init_alpha), jnp.float32)
-        example = {
-            "obs": obs[0],
-            "action": action[0],
-            "reward": jnp.zeros((), jnp.float32),
-            "next_obs": obs[0],
-            "done": jnp.zeros((), jnp.float32),
-            "mask": jnp.zeros((), bool),
-        }
-        if self._global():
-            example.update(state=state[0], next_state=state[0])
-        return TrainState(
+        critic_params = self.critic.init(k_critic, inputs, action)
+        log_alpha = jnp.asarray(math.log(self.config.init_alpha), jnp.float32)
+        return dict(
             actor_params=actor_params,
             critic_params=critic_params,
             target_critic_params=jax.tree_util.tree_map(jnp.copy, critic_params),
@@ -708,14 +406,16 @@ class SAC:
             actor_opt=self.actor_tx.init(actor_params),
             critic_opt=self.critic_tx.init(critic_params),
             alpha_opt=self.alpha_tx.init(log_alpha),
-            buffer=ReplayBuffer.create(cfg.buffer_size, example),
-            runner=runner,
-            curriculum=cur.init_curriculum_state(self.tables),
-            key=k_next,
-            update=jnp.zeros((), jnp.int32),
-            env_steps=jnp.zeros((), jnp.int32),
-            grad_steps=jnp.zeros((), jnp.int32),
         )
+
+    def explore(
+        self, actor_params: PyTree, obs: Array, noise: Array | None, key: Array
+    ) -> tuple[Array, None]:
+        """A sample of the policy (SAC explores by its own entropy)."""
+        return self.actor.apply(actor_params, obs, method="dist").sample(key), None
+
+    def idle_metrics(self, learner: Mapping[str, Any]) -> dict[str, Array]:
+        return {**super().idle_metrics(learner), "alpha": jnp.exp(learner["log_alpha"])}
 
     # ---------------------------------------------------------------- losses
     def critic_target(
@@ -732,16 +432,6 @@ class SAC:
         soft_v = jnp.min(q_next, axis=0) - alpha * next_logp
         target = batch["reward"] + cfg.gamma * (1.0 - batch["done"]) * soft_v
         return jax.lax.stop_gradient(target)
-
-    def critic_loss(
-        self, critic_params: PyTree, batch: Mapping[str, Array], target: Array
-    ) -> tuple[Array, Array]:
-        """``½ Σ_j mean_mask (Q_j(s, a) − y)²`` and the critics' mean Q over masked rows."""
-        inputs = self.critic_inputs(batch["obs"], batch.get("state"))
-        q = self.critic.apply(critic_params, inputs, batch["action"])  # (num_qs, batch)
-        mask = batch["mask"]
-        loss = 0.5 * jnp.sum(jax.vmap(lambda qj: masked_mean(jnp.square(qj - target), mask))(q))
-        return loss, masked_mean(jnp.mean(q, axis=0), mask)
 
     def actor_loss(
         self,
@@ -782,33 +472,29 @@ class SAC:
         (c_loss, q_mean), g_critic = jax.value_and_grad(self.critic_loss, has_aux=True)(
             learner["critic_params"], batch, target
         )
-        up, learner["critic_opt"] = self.critic_tx.update(
-            g_critic, learner["critic_opt"], learner["critic_params"]
+        learner["critic_params"], learner["critic_opt"] = apply_grads(
+            self.critic_tx, g_critic, learner["critic_opt"], learner["critic_params"]
         )
-        learner["critic_params"] = optax.apply_updates(learner["critic_params"], up)
 
         (a_loss, logp), g_actor = jax.value_and_grad(self.actor_loss, has_aux=True)(
             learner["actor_params"], learner["critic_params"], learner["log_alpha"], batch, k_actor
         )
-        up, learner["actor_opt"] = self.actor_tx.update(
-            g_actor, learner["actor_opt"], learner["actor_params"]
+        learner["actor_params"], learner["actor_opt"] = apply_grads(
+            self.actor_tx, g_actor, learner["actor_opt"], learner["actor_params"]
         )
-        learner["actor_params"] = optax.apply_updates(learner["actor_params"], up)
 
         t_loss, g_alpha = jax.value_and_grad(temperature_loss)(
             learner["log_alpha"], logp, mask, self.target_entropy
         )
         if cfg.autotune_alpha:
-            up, learner["alpha_opt"] = self.alpha_tx.update(
-                g_alpha, learner["alpha_opt"], learner["log_alpha"]
+            learner["log_alpha"], learner["alpha_opt"] = apply_grads(
+                self.alpha_tx, g_alpha, learner["alpha_opt"], learner["log_alpha"]
             )
-            learner["log_alpha"] = optax.apply_updates(learner["log_alpha"], up)
 
         grad_steps = learner["grad_steps"] + 1
         learner["grad_steps"] = grad_steps
-        tau = jnp.where(grad_steps % cfg.target_update_every == 0, cfg.tau, 0.0)
         learner["target_critic_params"] = polyak(
-            learner["critic_params"], learner["target_critic_params"], tau
+            learner["critic_params"], learner["target_critic_params"], self.target_tau(grad_steps)
         )
         info = {
             "critic_loss": c_loss,
@@ -822,124 +508,6 @@ class SAC:
             "grad_norm_critic": optax.tree.norm(g_critic),
         }
         return learner, info
-
-    def _learn(
-        self, learner: dict[str, Any], buffer: ReplayBuffer, key: Array
-    ) -> tuple[dict[str, Any], dict[str, Array]]:
-        """``updates_per_step`` gradient steps, each on a fresh uniform batch; mean metrics."""
-
-        def body(learner: dict[str, Any], k: Array) -> tuple[dict[str, Any], dict[str, Array]]:
-            k_sample, k_step = jax.random.split(k)
-            batch = buffer.sample(k_sample, self.config.batch_size)
-            return self.learn_step(learner, batch, k_step)
-
-        learner, infos = jax.lax.scan(body, learner, jax.random.split(key, self.updates_per_step))
-        return learner, jax.tree_util.tree_map(jnp.mean, infos)
-
-    # ---------------------------------------------------------------- update
-    def _env_step(
-        self, ts: TrainState, key: Array, params: Any
-    ) -> tuple[RunnerState, dict[str, Array], Array, Array]:
-        """Steps every env once: the runner after it, the ``B`` replay rows, episode records, dones."""
-        cfg, e, n = self.config, self.config.num_envs, self.num_agents
-        runner = ts.runner
-        k_act, k_rand, k_env = jax.random.split(key, 3)
-        obs = self._flat(runner.obs)
-        alive = self._flat(jax.vmap(self.env.alive_of)(runner.env_state))
-        dist = self.actor.apply(ts.actor_params, obs, method="dist")
-        random_action = self.env.action_space().sample(k_rand, self.batch)
-        action = jnp.where(ts.env_steps < cfg.learning_starts, random_action, dist.sample(k_act))
-        next_obs, env_state, reward, terminated, _truncated, info = self.env.step_batch(
-            jax.random.split(k_env, e), runner.env_state, action.reshape((e, n, -1)), params
-        )
-        rows = {
-            "obs": obs,
-            "action": action,
-            "reward": self._flat(reward),
-            # The observation before any auto-reset: the true next observation of an episode's last step.
-            "next_obs": self._flat(info["final_observation"]),
-            # Terminations only: a truncated (time-limit) step bootstraps from its final observation.
-            "done": self._flat(terminated).astype(jnp.float32),
-            "mask": alive,
-        }
-        done = info["episode_done"]  # (E,)
-        next_state = runner.state
-        if self._global():
-            rows["state"] = self._flat(runner.state)
-            rows["next_state"] = self._flat(info["final_global_state"])
-            next_state = next_global_state(
-                done,
-                info["final_global_state"],
-                lambda: self._state_of(next_obs, env_state, params),
-            )
-        ep_return = runner.ep_return + jnp.sum(reward, axis=1)
-        records = cur.episode_records(self.metric_names, info["metrics"], ep_return)
-        runner = RunnerState(
-            env_state=env_state,
-            obs=next_obs,
-            state=next_state,
-            ep_return=jnp.where(done, 0.0, ep_return),
-        )
-        return runner, rows, records, done
-
-    def update(self, ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
-        """One step of every env, its transitions stored, then ``updates_per_step`` gradient steps
-        (once ``learning_starts`` env steps have been collected); curriculum bookkeeping."""
-        cfg = self.config
-        key, k_step, k_learn, k_reset = jax.random.split(ts.key, 4)
-        params = self.stage_params(ts.curriculum.stage)
-        runner, rows, records, dones = self._env_step(ts, k_step, params)
-        buffer = ts.buffer.add(rows)
-        env_steps = ts.env_steps + self.steps_per_update
-
-        learner = {f: getattr(ts, f) for f in LEARNER_FIELDS}
-        # The same test as the random actions': the first `learning_starts` env steps only collect.
-        learning = (ts.env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
-        zeros = {k: jnp.zeros((), jnp.float32) for k in LEARN_METRICS}
-        learner, learn_info = jax.lax.cond(
-            learning,
-            lambda: self._learn(learner, buffer, k_learn),
-            lambda: (learner, {**zeros, "alpha": jnp.exp(learner["log_alpha"])}),
-        )
-
-        cstate, promote = cur.step_curriculum(
-            ts.curriculum, self.tables, records, dones, self.steps_per_update
-        )
-        # On promotion every env restarts under the new stage's params; the buffer keeps its rows.
-        runner = jax.lax.cond(
-            promote,
-            lambda: self._fresh_runner(k_reset, self.stage_params(cstate.stage)),
-            lambda: runner,
-        )
-        n_done = jnp.sum(dones)
-        episode_means = cur.episode_means(self.metric_names, records, dones)
-        metrics = {
-            **learn_info,
-            "learning": learning.astype(jnp.float32),
-            "reward_mean": masked_mean(rows["reward"], rows["mask"]),
-            "alive_share": jnp.mean(rows["mask"].astype(jnp.float32)),
-            "buffer_size": buffer.size.astype(jnp.float32),
-            "episodes": n_done.astype(jnp.float32),
-            "stage": cstate.stage.astype(jnp.float32),
-            "promoted": promote.astype(jnp.float32),
-            **episode_means,
-        }
-        new_ts = ts.replace(
-            **learner,
-            buffer=buffer,
-            runner=runner,
-            curriculum=cstate,
-            key=key,
-            update=ts.update + 1,
-            env_steps=env_steps,
-        )
-        return new_ts, metrics
-
-    def run(self, ts: TrainState, num_updates: int) -> tuple[TrainState, dict[str, Array]]:
-        """``num_updates`` updates in one ``lax.scan``; metrics stacked ``(num_updates,)``."""
-        return jax.lax.scan(lambda s, _: self.update(s), ts, None, length=num_updates)
-
-    train = run
 
 
 def sac_policy(
@@ -955,13 +523,9 @@ def sac_policy(
     the config they were trained with: the actor is rebuilt by :func:`default_networks` (or given).
     ``deterministic`` acts with ``tanh(mean)`` rescaled to the Box; otherwise actions are sampled.
     """
-    from stigmax.policies.learned import LearnedPolicy
-
-    if not isinstance(config, SACConfig):
-        config = make_config(config)
-    if actor is None:
-        actor = default_networks(env, config)[0]
-    return LearnedPolicy(env, actor, actor_params, deterministic)
+    return learned_policy(
+        env, actor_params, config, SACConfig, make_config, default_networks, deterministic, actor
+    )
 
 
 def make_train(
@@ -980,14 +544,27 @@ def make_train(
         actor: actor network (default: :func:`default_networks`).
         critic: critic network.
     """
-    if not isinstance(config, SACConfig):
-        config = make_config(config)
-    if env is None:
-        raise ValueError("sac: make_train needs an env with a Box action space")
-    trainer = SAC(env, config, curriculum, actor, critic)
+    return make_train_fn(SAC, SACConfig, make_config, config, env, curriculum, actor, critic)
 
-    def train(key: Array) -> tuple[TrainState, dict[str, Array]]:
-        return trainer.run(trainer.init(key), trainer.num_updates)
 
-    train.trainer = trainer  # type: ignore[attr-defined]
-    return train
+__all__ = [
+    "LEARNER_FIELDS",
+    "LEARN_METRICS",
+    "SAC",
+    "QNetwork",
+    "ReplayBuffer",
+    "RunnerState",
+    "SACConfig",
+    "SquashedGaussianActor",
+    "TanhNormal",
+    "TrainState",
+    "TwinQ",
+    "box_bounds",
+    "default_networks",
+    "log1m_tanh_sq",
+    "make_config",
+    "make_train",
+    "polyak",
+    "sac_policy",
+    "temperature_loss",
+]
