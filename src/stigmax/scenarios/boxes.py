@@ -89,8 +89,8 @@ Metrics (``info["metrics"]``, episode so far)
     ``items_delivered`` N, ``all_delivered``, ``completion_time`` ΔT (s: the last delivery when
     every box is home, else the time elapsed), ``path_length`` P_N (mean distance driven per robot
     up to then, m), ``efficiency`` E = N / (ΔT · P_N) (the document's eq. 10), ``grips``, ``drops``,
-    ``collisions`` (new robot–robot contacts), ``found_rate`` (share of robot-steps with a front
-    reading above FindThreshold), and per delivered item ``k`` (in order of delivery, without
+    ``collisions`` (new robot–robot contacts), ``found_rate`` (share of robot-steps in which a
+    robot that grips nothing has a front reading above FindThreshold), and per delivered item ``k`` (in order of delivery, without
     ``respawn``) ``time_item_kk`` (s) and ``path_item_kk`` (P at that moment, m), NaN when fewer
     items were delivered: the document's table 2.
 """
