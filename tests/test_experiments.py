@@ -708,6 +708,10 @@ def test_cumulative_figure_parses_draws_and_names_bad_input(tmp_path: Path) -> N
         raw["studies"][0]["figures"] = [figure | bad]
         with pytest.raises(ValueError, match=message):
             parse(raw)
+    # A misspelt key is an error naming it, not silently ignored ('training' for 'trainings').
+    raw["studies"][0]["figures"] = [{"kind": "training", "training": ["x"]}]
+    with pytest.raises(ValueError, match=r"'training'.*trainings"):
+        parse(raw)
 
 
 def test_nan_metrics_survive_the_table_and_are_left_out_of_means_and_tests(tmp_path: Path) -> None:

@@ -123,7 +123,10 @@ studies:
     figures:
       - {kind: bars, metrics: [completion_time, path_length, efficiency], x: policy}
       - {kind: cumulative, prefix: time_item, hue: policy, xlabel: "time (s)", ylabel: "items retrieved"}
-      - {kind: training, training: [ppo_search, ppo_transport, e2e_mappo], metric: episode/return}
+      # One panel per training: their rewards are on different scales (eq. 1-2 per step, eq. 3-7, deliveries).
+      - {kind: training, trainings: [ppo_search], metric: episode/return}
+      - {kind: training, trainings: [ppo_transport], metric: episode/return}
+      - {kind: training, trainings: [e2e_mappo], metric: episode/items_delivered}
 
   - name: dynamic
     title: "2. Moving boxes and box sizes"

@@ -196,11 +196,17 @@ studies:
     xlabel: time (s)
     ylabel: items retrieved
   - kind: training
-    training:
+    trainings:
     - ppo_search
-    - ppo_transport
-    - e2e_mappo
     metric: episode/return
+  - kind: training
+    trainings:
+    - ppo_transport
+    metric: episode/return
+  - kind: training
+    trainings:
+    - e2e_mappo
+    metric: episode/items_delivered
 - name: dynamic
   title: 2. Moving boxes and box sizes
   question: 'Does PPO-PPO keep its lead over PSO-PPO when the boxes wander until gripped,

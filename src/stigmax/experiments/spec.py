@@ -83,6 +83,8 @@ STUDY_KEYS += ("figures", "episodes", "notes")
 QUICK_KEYS = ("episodes", "training_seeds", "training_set", "levels", "studies")
 TESTS = ("anova1", "anova2", "welch", "wilcoxon", "spearman", "iqm")
 FIGURE_KINDS = ("bars", "lines", "paired", "training", "cumulative")
+FIGURE_KEYS = ("kind", "metric", "metrics", "x", "hue", "factor", "a", "b", "where", "title")
+FIGURE_KEYS += ("trainings", "prefix", "xlabel", "ylabel")
 ANALYSIS_KEYS = ("test", "metric", "factor", "factors", "x", "by", "where", "reference", "a", "b")
 ANALYSIS_KEYS += ("pair_on", "expect", "why", "sensitivity")
 
@@ -731,6 +733,8 @@ def _check_figure(
 ) -> dict[str, Any]:
     _require(fg, where)
     kind = fg.get("kind")
+    # A misspelt key (``training`` for ``trainings``) would otherwise be ignored without a word.
+    _check_keys(fg, FIGURE_KEYS, where)
     if kind not in FIGURE_KINDS:
         raise ValueError(f"{where}.kind = {kind!r}; allowed: {', '.join(FIGURE_KINDS)}")
     if kind == "training":
