@@ -333,12 +333,7 @@ class DDPG(OffPolicyTrainer):
         del key
         learner = dict(learner)
         target = self.critic_target(learner, batch)
-        (c_loss, q_mean), g_critic = jax.value_and_grad(self.critic_loss, has_aux=True)(
-            learner["critic_params"], batch, target
-        )
-        learner["critic_params"], learner["critic_opt"] = apply_grads(
-            self.critic_tx, g_critic, learner["critic_opt"], learner["critic_params"]
-        )
+        c_loss, q_mean, g_critic = self.critic_step(learner, batch, target)
         a_loss, g_actor = jax.value_and_grad(self.actor_loss)(
             learner["actor_params"], learner["critic_params"], batch
         )

@@ -519,6 +519,20 @@ class OffPolicyTrainer:
         loss = 0.5 * jnp.sum(jax.vmap(lambda qj: masked_mean(jnp.square(qj - target), mask))(q))
         return loss, masked_mean(jnp.mean(q, axis=0), mask)
 
+    def critic_step(
+        self, learner: dict[str, Any], batch: Mapping[str, Array], target: Array
+    ) -> tuple[Array, Array, PyTree]:
+        """One Adam step of the critics toward ``target``, in place on ``learner``; returns the
+        loss, the mean Q and the gradient (for the metrics). Both learners run it before their
+        actor step, which then reads the updated critics."""
+        (loss, q_mean), grads = jax.value_and_grad(self.critic_loss, has_aux=True)(
+            learner["critic_params"], batch, target
+        )
+        learner["critic_params"], learner["critic_opt"] = apply_grads(
+            self.critic_tx, grads, learner["critic_opt"], learner["critic_params"]
+        )
+        return loss, q_mean, grads
+
     def _learn(
         self, learner: dict[str, Any], buffer: ReplayBuffer, key: Array
     ) -> tuple[dict[str, Any], dict[str, Array]]:

@@ -334,7 +334,7 @@ class BoxesEnv(MultiAgentEnv[BoxesState, BoxesParams]):
         b = self.config.max_boxes
         one_hot = (grip[:, None] == jnp.arange(b)[None, :]).astype(jnp.float32)  # (N, B)
         count = jnp.sum(one_hot, 0)
-        mean_pos = (one_hot.T @ pos) / jnp.maximum(count, 1.0)[:, None]
+        mean_pos = self._carrier_mean(grip, pos, count)
         front = pos + (params.robot_radius + params.small_box_radius) * jnp.stack(
             [jnp.cos(heading), jnp.sin(heading)], -1
         )
