@@ -165,6 +165,49 @@ def test_delay_line_returns_what_was_pushed_latency_steps_ago():
     assert payload.dtype == jnp.int32 and np.asarray(received).all()
 
 
+def test_delay_read_fractional_rounds_each_sender_to_floor_or_ceil():
+    n, max_latency, steps = 16, 3, 4
+    rng = np.random.default_rng(5)
+    payloads = rng.normal(size=(steps, n, 2)).astype(np.float32)
+    masks = rng.uniform(size=(steps, n, n)) < 0.5
+    line = comms.delay_init(n, (2,), max_latency)
+    for t in range(steps):
+        line = comms.delay_push(line, jnp.asarray(payloads[t]), jnp.asarray(masks[t]))
+    keys = jax.random.split(jax.random.PRNGKey(3), 400)
+    read = jax.jit(jax.vmap(comms.delay_read_fractional, in_axes=(None, None, 0)))
+
+    # Whole latencies (and latencies clipped to the line) are delay_read, whatever the key.
+    for lat, whole in [(0.0, 0), (1.0, 1), (2.0, 2), (3.0, 3), (7.5, 3), (-1.0, 0)]:
+        pay, rec = read(line, jnp.float32(lat), keys[:8])
+        want_pay, want_rec = comms.delay_read(line, whole)
+        np.testing.assert_array_equal(pay, np.broadcast_to(want_pay, pay.shape))
+        np.testing.assert_array_equal(rec, np.broadcast_to(want_rec, rec.shape))
+    np.testing.assert_array_equal(read(line, jnp.float32(0.0), keys[:1])[0][0], payloads[-1])
+
+    # 0.8 steps: each sender is one step late with probability 0.8, all its receivers alike.
+    pay, rec = map(np.asarray, read(line, jnp.float32(0.8), keys))
+    newest, older = payloads[-1], payloads[-2]
+    late = (pay == older[None]).all(-1)  # (K, N)
+    on_time = (pay == newest[None]).all(-1)
+    assert (late ^ on_time).all()  # every sender's payload is one of the two, whole
+    assert abs(late.mean() - 0.8) < 0.03
+    assert 0.6 < late.mean(0).min() and late.mean(0).max() < 0.95  # per sender, not per agent
+    # The received column of a sender comes from the same step as its payload.
+    want = np.where(late[:, None, :], masks[-2][None], masks[-1][None])
+    np.testing.assert_array_equal(rec, want)
+    # Different senders draw independently.
+    assert 0 < late.all(1).mean() < 0.1
+
+    # Before two pushes, the late senders' messages have not arrived yet.
+    fresh = comms.delay_push(
+        comms.delay_init(n, (2,), max_latency), jnp.asarray(payloads[0]), jnp.ones((n, n), bool)
+    )
+    pay, rec = map(np.asarray, read(fresh, jnp.float32(0.5), keys[:50]))
+    late = ~rec.any(1)  # (K, N) senders whose column is empty
+    assert 0.4 < late.mean() < 0.6
+    np.testing.assert_array_equal(rec, np.broadcast_to(~late[:, None, :], rec.shape))
+
+
 def ref_max_merge(maps, received, payload):
     out = maps.copy()
     for i in range(len(maps)):

@@ -7,7 +7,8 @@ A step of communication is four pure pieces, composed by the scenario:
 2. :func:`drop_messages`: independent per-direction packet loss, so ``received`` may be asymmetric
    even though links are not;
 3. :class:`DelayLine`: a fixed-size ring buffer delaying payloads and masks by a traced latency, so
-   a latency sweep is a ``vmap`` over one compile;
+   a latency sweep is a ``vmap`` over one compile (:func:`delay_read_fractional` for latencies that
+   are not a whole number of steps);
 4. :func:`max_merge`: the receiver-side fusion of shared maps (coverage, visited cells, pheromone
    maxima), plus :func:`message_bytes` for bandwidth accounting.
 
@@ -190,6 +191,37 @@ def delay_read(line: DelayLine, latency: Array | int) -> tuple[Array, Array]:
     slot = (line.head - latency) % length
     received = line.received[slot] & (latency < line.pushes)
     return line.payloads[slot], received
+
+
+def delay_read_fractional(
+    line: DelayLine, latency: Array | float, key: Array
+) -> tuple[Array, Array]:
+    """What arrives now under a latency of ``latency`` steps that need not be an integer.
+
+    A control step is often longer than the radio latency (200 ms against a 250 ms step), so the
+    delay of each sender's packet is ``floor(latency)`` or ``ceil(latency)`` steps, the later with
+    probability ``latency − floor(latency)``: the mean delay is ``latency``, drawn per sender and
+    step (a broadcast packet reaches all its receivers equally late).
+
+    Args:
+        line: the delay line.
+        latency: traced float, clipped to ``[0, max_latency]``.
+        key: PRNG key for the per-sender rounding.
+
+    Returns:
+        ``(payload (N, ...), received (N, N))`` as :func:`delay_read`, sender by sender.
+    """
+    lat = jnp.clip(jnp.asarray(latency, jnp.float32), 0.0, float(line.max_latency))
+    lo = jnp.floor(lat).astype(jnp.int32)
+    hi = jnp.minimum(lo + 1, line.max_latency)
+    pay_lo, rec_lo = delay_read(line, lo)
+    pay_hi, rec_hi = delay_read(line, hi)
+    n = line.received.shape[1]
+    late = jax.random.uniform(key, (n,)) < (lat - lo)  # (N,) per sender
+    extra = (1,) * (pay_lo.ndim - 1)
+    payload = jnp.where(late.reshape((n, *extra)), pay_hi, pay_lo)
+    received = jnp.where(late[None, :], rec_hi, rec_lo)
+    return payload, received
 
 
 def max_merge(maps: Array, received: Array, payload: Array | None = None) -> Array:
