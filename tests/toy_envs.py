@@ -205,3 +205,110 @@ def train_in_chunks(env: MultiAgentEnv, trainer: Any, chunks: int, chunk: int) -
         states.append(ts)
         metrics.append(jax.device_get(m))
     return SimpleNamespace(env=env, trainer=trainer, run=run, states=states, metrics=metrics)
+
+
+# ------------------------------------------------------------------------------------------ relay
+# A tiny communication-graph task for the graph encoder (``encoder='gcn'``), following the
+# ``graph_layout`` observation contract of :class:`stigmax.nets.GraphEncoder`.
+#
+# Every step each agent draws a fresh bit and broadcasts it (its ``msg`` block, ±1); agent ``i`` is
+# rewarded +1 for acting with the bit of agent ``(i + 1) % N``, which reaches ``i`` over the directed
+# ring link ``(i + 1) -> i`` with probability ``link_prob`` (``received[i, i + 1]``; no other links).
+# Nothing in agent ``i``'s own row tells that bit (its local block holds its *own* bit and the time),
+# so a policy on the row earns 1/2 per agent-step, one that reads the delivered message earns
+# ``link_prob + (1 - link_prob) / 2``. Link quality is 1 on delivered links, 0 elsewhere;
+# proximity is random noise in [0, 1].
+
+
+@dataclass(frozen=True)
+class RelayConfig:
+    num_agents: int = param(3, lo=2, hi=64, doc="Agents.")
+
+
+@struct.dataclass
+class RelayParams:
+    max_steps: int = param(4, lo=1, hi=1000, doc="Episode length.")
+    link_prob: float = param(1.0, lo=0.0, hi=1.0, doc="Delivery probability of each ring link.")
+
+
+@struct.dataclass
+class RelayState(EnvState):
+    bits: jax.Array  # (N,) int32 what each agent broadcasts this step
+    received: jax.Array  # (N, N) float32 received[i, j]: i got j's message
+    proximity: jax.Array  # (N, N) float32
+    hits: jax.Array  # () float32 rewarded actions this episode
+
+
+class RelayEnv(MultiAgentEnv):
+    env_id = "relaytest-v0"
+
+    def __init__(self, **overrides: Any):
+        self._configure(RelayConfig, RelayParams, overrides)
+
+    @property
+    def num_agents(self) -> int:
+        return self.config.num_agents
+
+    @property
+    def graph_layout(self) -> tuple[int, int, int]:
+        return (2, 1, self.num_agents)
+
+    def _draw(self, key, params):
+        n = self.num_agents
+        k_bits, k_link, k_prox = jax.random.split(key, 3)
+        bits = jax.random.bernoulli(k_bits, 0.5, (n,)).astype(jnp.int32)
+        ring = jnp.roll(jnp.eye(n), 1, axis=1)  # ring[i, (i + 1) % n] = 1
+        up = jax.random.bernoulli(k_link, params.link_prob, (n,))
+        received = ring * up[:, None].astype(jnp.float32)
+        proximity = jax.random.uniform(k_prox, (n, n), jnp.float32)
+        return bits, received, proximity
+
+    def _obs(self, state: RelayState, params: RelayParams) -> jax.Array:
+        n = self.num_agents
+        sign = (2.0 * state.bits - 1.0).astype(jnp.float32)
+        frac = jnp.broadcast_to(state.time / params.max_steps, (n,)).astype(jnp.float32)
+        local = jnp.stack([sign, frac], axis=1)  # (N, 2): own bit, time
+        return jnp.concatenate(
+            [local, sign[:, None], state.received, state.received, state.proximity], axis=1
+        )
+
+    def reset_env(self, key, params):
+        bits, received, proximity = self._draw(key, params)
+        n = self.num_agents
+        state = RelayState(
+            time=jnp.int32(0),
+            alive=jnp.ones((n,), bool),
+            bits=bits,
+            received=received,
+            proximity=proximity,
+            hits=jnp.float32(0.0),
+        )
+        return self._obs(state, params), state
+
+    def step_env(self, key, state, actions, params):
+        target = jnp.roll(state.bits, -1)  # agent i's target: bit of agent (i + 1) % n
+        hit = (actions == target).astype(jnp.float32)
+        bits, received, proximity = self._draw(key, params)
+        time = state.time + 1
+        new = state.replace(
+            time=time,
+            bits=bits,
+            received=received,
+            proximity=proximity,
+            hits=state.hits + jnp.sum(hit),
+        )
+        n = self.num_agents
+        trunc = jnp.broadcast_to(time >= params.max_steps, (n,))
+        info = {"metrics": {"hits": new.hits}}
+        return self._obs(new, params), new, hit, jnp.zeros(n, bool), trunc, info
+
+    def global_state(self, state, params=None):
+        params = self._params(params)
+        target = (2.0 * jnp.roll(state.bits, -1) - 1.0).astype(jnp.float32)
+        return jnp.concatenate([self._obs(state, params), target[:, None]], axis=1)
+
+    def observation_space(self, params=None):
+        return Box(-1.0, 1.0, (3 + 3 * self.num_agents,))
+
+    def action_space(self, params=None):
+        return Discrete(2)

@@ -11,6 +11,9 @@ distribution has ``sample``, ``log_prob``, ``entropy`` and ``mode``).
 Data layout. ``E`` environments × ``N`` agent slots are flattened to ``B = E·N`` sequences. A rollout
 of ``T`` steps is stored time-major ``(T, B, ...)``; training cuts each sequence into ``T / chunk_len``
 chunks that start from the hidden state stored during the rollout (:func:`ppo_core.chunk_sequences`).
+The flattening is env-major (row ``e·N + i`` is agent ``i`` of env ``e``), so each env's ``N`` rows are
+one contiguous swarm, as a graph encoder (``encoder='gcn'``) reads them; its minibatches are drawn as
+whole (chunk, env) swarms (:func:`swarm_minibatch_indices`).
 
 # Important: which done does what.
 # * The hidden state is reset by the *previous* step's ``info["episode_done"]`` (broadcast to the agents):
@@ -156,7 +159,10 @@ class MAPPOConfig:
         choices=ENCODERS,
         doc="Trunk encoder of actor and critic: mlp, or cnn = three conv + max-pool + ReLU stages "
         "then mlp_layers Dense blocks of width hidden (grid envs with obs_shape_chw / "
-        "state_shape_chw, e.g. search-track-v0).",
+        "state_shape_chw, e.g. search-track-v0), or gcn = mlp_layers message rounds over the "
+        "delivered communication graph (graph envs with graph_layout, e.g. urban-v0; the critic "
+        "uses it only when critic=local, else an MLP on the global state; minibatches keep whole "
+        "swarms).",
     )
     cnn_channels: str = P.param(
         ",".join(str(c) for c in DEFAULT_CNN_CHANNELS),
@@ -295,7 +301,10 @@ def default_networks(env: MultiAgentEnv, config: MAPPOConfig) -> tuple[nn.Module
 
     With ``encoder='cnn'`` the MLP becomes a :class:`stigmax.nets.ConvEncoder`: the actor's over
     ``env.obs_shape_chw``, the critic's over ``env.state_shape_chw`` (centralized) or
-    ``env.obs_shape_chw`` (local, IPPO).
+    ``env.obs_shape_chw`` (local, IPPO). With ``encoder='gcn'`` the actor is a
+    :class:`stigmax.nets.GraphEncoder` over ``env.graph_layout``; so is the critic when
+    ``critic='local'`` (it reads the observations), while a centralized critic keeps the MLP on the
+    global state, which has no graph layout.
 
     The actor's head follows the env's action space: categorical for (Multi)Discrete, a diagonal
     Gaussian (initial log-std ``config.log_std_init``) for Box.
@@ -315,6 +324,11 @@ def default_networks(env: MultiAgentEnv, config: MAPPOConfig) -> tuple[nn.Module
         critic_field = "obs_shape_chw" if config.critic == "local" else "state_shape_chw"
         for target, field in ((actor_kwargs, "obs_shape_chw"), (critic_kwargs, critic_field)):
             target.update(encoder="cnn", obs_shape=_grid_shape(env, field), cnn_channels=channels)
+    elif config.encoder == "gcn":
+        layout = _graph_layout(env)
+        targets = (actor_kwargs, critic_kwargs) if config.critic == "local" else (actor_kwargs,)
+        for target in targets:
+            target.update(encoder="gcn", graph_layout=layout)
     elif config.encoder != "mlp":
         raise ValueError(f"mappo: 'encoder' = {config.encoder!r}; allowed: {', '.join(ENCODERS)}")
     dim = action_dim(env)
@@ -339,6 +353,64 @@ def _grid_shape(env: MultiAgentEnv, field: str) -> tuple[int, int, int]:
             f"(use encoder 'mlp' for this env)"
         )
     return tuple(int(s) for s in shape)  # type: ignore[return-value]
+
+
+def _graph_layout(env: MultiAgentEnv) -> tuple[int, int, int]:
+    """``env.graph_layout`` as ``(local_dim, msg_dim, num_agents)``, what ``encoder='gcn'`` reads.
+
+    Raises:
+        ValueError: naming the env when it has no such layout, or one that does not match its
+            observation width or agent count.
+    """
+    name = getattr(env, "env_id", type(env).__name__)
+    layout = getattr(env, "graph_layout", None)
+    if layout is None or len(tuple(layout)) != 3:
+        raise ValueError(
+            f"mappo: encoder 'gcn' needs env.graph_layout = (local_dim, msg_dim, num_agents), the "
+            f"communication-graph layout of its observation rows; {name} has graph_layout = "
+            f"{layout!r} (use encoder 'mlp' for this env)"
+        )
+    local_dim, msg_dim, n = (int(s) for s in layout)
+    width = int(env.observation_space().shape[-1])
+    if n != env.num_agents or width != local_dim + msg_dim + 3 * n:
+        raise ValueError(
+            f"mappo: {name}.graph_layout = {tuple(layout)!r} does not match its {env.num_agents} "
+            f"agents and {width}-feature observations (local_dim + msg_dim + 3 * num_agents)"
+        )
+    return local_dim, msg_dim, n
+
+
+def swarm_minibatch_indices(
+    key: Array, num_columns: int, group: int, num_minibatches: int
+) -> Array:
+    """A random split of ``num_columns`` training-chunk columns into ``num_minibatches`` minibatches
+    ``(num_minibatches, num_columns // num_minibatches)`` that keeps blocks of ``group`` consecutive
+    columns whole and in order.
+
+    :func:`ppo_core.chunk_sequences` puts chunk ``c`` of sequence ``b`` at column ``c * B + b``
+    (``B = num_envs * num_agents``, env-major), so with ``group = num_agents`` each block is one
+    (chunk, env): a whole swarm, as a graph encoder needs. ``group = 1`` is the plain permutation
+    (the same indices as ``jax.random.permutation(key, num_columns)``).
+
+    Raises:
+        ValueError: if ``group`` does not divide ``num_columns`` or ``num_minibatches`` does not
+            divide the number of groups.
+    """
+    if num_columns % group:
+        raise ValueError(f"{num_columns} columns do not split into groups of {group}")
+    groups = num_columns // group
+    if groups % num_minibatches:
+        raise ValueError(
+            f"{groups} swarm groups (of {group} columns) do not split into {num_minibatches} "
+            f"minibatches"
+        )
+    perm = jax.random.permutation(key, groups)
+    idx = (perm[:, None] * group + jnp.arange(group)[None, :]).reshape(-1)
+    return idx.reshape((num_minibatches, num_columns // num_minibatches))
+
+
+def _is_graph(module: nn.Module) -> bool:
+    return getattr(module, "encoder", "mlp") == "gcn"
 
 
 # ------------------------------------------------------------------------------------------ trainer
@@ -379,6 +451,15 @@ class MAPPO:
                 f"mappo: 'num_minibatches' = {config.num_minibatches} must divide the "
                 f"{self.batch * (config.rollout_len // config.chunk_len)} training chunks "
                 f"(num_envs x agents x rollout_len / chunk_len)"
+            )
+        # A graph encoder mixes the rows of one swarm: minibatches then hold whole (chunk, env) swarms.
+        self.swarm_group = env.num_agents if _is_graph(self.actor) or _is_graph(self.critic) else 1
+        num_groups = config.num_envs * (config.rollout_len // config.chunk_len)
+        if self.swarm_group > 1 and num_groups % config.num_minibatches:
+            raise ValueError(
+                f"mappo: 'num_minibatches' = {config.num_minibatches} must divide the {num_groups} "
+                f"swarm chunks (num_envs x rollout_len / chunk_len): encoder 'gcn' keeps each "
+                f"(chunk, env) swarm of {env.num_agents} agents in one minibatch"
             )
         self.curriculum = curriculum or cur.Curriculum.single()
         if len(cur.split_phases(self.curriculum)) > 1:
@@ -673,8 +754,13 @@ class MAPPO:
             return (actor_params, critic_params, actor_opt, critic_opt), (info, norms)
 
         def epoch(carry: tuple, key_e: Array) -> tuple[tuple, tuple]:
-            perm = jax.random.permutation(key_e, num_chunks)
-            idx = perm.reshape((cfg.num_minibatches, mb_size))
+            if self.swarm_group > 1:
+                idx = swarm_minibatch_indices(
+                    key_e, num_chunks, self.swarm_group, cfg.num_minibatches
+                )
+            else:
+                perm = jax.random.permutation(key_e, num_chunks)
+                idx = perm.reshape((cfg.num_minibatches, mb_size))
             return jax.lax.scan(minibatch, carry, idx)
 
         carry0 = (ts.actor_params, ts.critic_params, ts.actor_opt, ts.critic_opt)
