@@ -571,7 +571,7 @@ def reach_registered():
     yield "reachtest-v0"
 
 
-def test_continuous_run_trains_loads_greedily_and_refuses_export(reach_registered, tmp_path):
+def test_continuous_run_trains_loads_greedily_and_exports(reach_registered, tmp_path):
     import stigmax
     from stigmax import export as X
     from stigmax.rollout import evaluate
@@ -605,12 +605,14 @@ def test_continuous_run_trains_loads_greedily_and_refuses_export(reach_registere
     assert not np.allclose(sampled, actions) and np.all(np.abs(np.asarray(sampled)) <= 1.0)
     assert evaluate(env, policy, jax.random.PRNGKey(3), 2)["return"].shape == (2,)
 
-    # ONNX export handles categorical actors only: a clear refusal, nothing written.
+    # ONNX export writes the greedy action: the Gaussian's mean clipped to the Box.
     out = tmp_path / "policy.onnx"
-    with pytest.raises(X.ExportError, match="continuous-action policies are not exportable yet"):
-        X.export_onnx(run, out)
-    assert X.main_export([str(run), "--onnx", str(out)]) == 1
-    assert not out.exists()
+    report = X.export_onnx(run, out)
+    assert report.spec.head == "gaussian" and report.float_max_error <= 1e-5
+    exported, _ = X.session(out).run(
+        ["actions", "h_out"], {"obs": np.asarray(obs), "h_in": np.asarray(policy.init_carry(2))}
+    )
+    np.testing.assert_allclose(exported, actions, atol=1e-5)
 
 
 def _sac_config():

@@ -21,6 +21,40 @@ Model interface (opset 17, dynamic batch ``N``)::
              h_out    float32 [N, hidden]    the state to feed back as ``h_in`` next step
              actions  int64   [N, K]         greedy actions: argmax of each sub-action's logits
 
+A continuous-action (Box) actor has no logits; its model outputs the env action itself::
+
+    outputs  actions  float32 [N, D]         the greedy action, clipped to the Box (metadata
+                                             ``action_low``/``action_high``, ``action_shape``)
+             h_out    float32 [N, hidden]    as above ([N, 0] for the feed-forward off-policy actors)
+
+It is what the evaluation policy (:class:`stigmax.policies.learned.LearnedPolicy`, deterministic)
+sends the env: for a MAPPO/IPPO Gaussian head (metadata ``action_head: gaussian``) the mean, for a
+DDPG actor (``tanh``) ``center + half · tanh(head)`` with ``center, half = (high ± low) / 2``, and for
+a SAC actor (``tanh`` too) the same of its mean head (its log-std head is not exported); clipped to
+``[low, high]`` either way (``Min``/``Max`` nodes), so the output always lies in the Box. DDPG's and
+SAC's MLPs (``torso``: optional input LayerNorm, ``Dense → activation [→ LayerNorm]`` with widths
+of their own, metadata ``mlp_widths``) are the same blocks as the Actor's.
+
+A graph-encoder actor (``encoder: gcn``, :class:`stigmax.nets.GraphEncoder`) reads the whole
+swarm: its rows are ``[local | msg | received (N) | link_quality (N) | proximity (N)]``, so the
+width ``F = local_dim + msg_dim + 3N`` fixes ``N``, and its model's batch axis is not free::
+
+    inputs   obs      float32 [N, F]         one swarm's rows, in agent order (N fixed at export:
+                                             the training env's num_agents, metadata num_agents)
+             h_in     float32 [N, hidden]    as above ([N, 0] feed-forward)
+    outputs  logits, h_out, actions          as above (or actions, h_out for a Gaussian head)
+
+It is the per-robot computation of every robot at once: on hardware robot ``i`` computes its own
+row from the messages it received (one exchange per round, see :class:`stigmax.nets.GraphEncoder`),
+and row ``i`` of the model's outputs is exactly that robot's result, because nothing that was not
+delivered to ``i`` reaches row ``i``. :func:`time_per_robot` reports the swarm's time divided by
+``N``. The graph: ``Slice`` the blocks, the row-normalized adjacency ``received / max(1, Σ_j
+received)``, the two embeddings, then per round the edge gate ``Sigmoid(MatMul([N, N, 2] edges,
+[2, H]))``, ``Mul``/``ReduceSum`` over ``j`` for the gated mean, the update Dense, activation and
+LayerNorm. The int8 model keeps the embeddings (raw features, as ``dense_0``), the edge gates
+(two inputs each) and the head in float32 (:data:`GCN_FLOAT_NODES`); its check runs the whole swarm
+per call, as the model must (activation scales are then the swarm's, not one robot's).
+
 The network is the :class:`stigmax.nets.Actor` step: optional input LayerNorm, ``Dense → activation
 [→ LayerNorm]`` blocks, a flax ``GRUCell`` (``r = σ(W_ir x + b_ir + W_hr h)``, ``z`` likewise,
 ``n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))``, ``h' = (1 − z) n + z h``) with optional LayerNorm
@@ -47,6 +81,15 @@ robot, because its activation scales depend on the batch), at most :data:`MAX_AC
 of the alive agent-steps get a different greedy joint action, and the largest logit error is at
 most :data:`MAX_LOGIT_ERROR` of the float logits' range over the rollout. Otherwise
 :class:`ExportError` is raised and nothing is written.
+
+For a continuous actor the same rollout (driven by the float model's actions) bounds the largest
+``|int8 − float|`` action entry over the alive agent-steps, relative to the Box's width ``high −
+low`` of its dimension (the float actions' range over the rollout where the Box is unbounded), by
+:data:`MAX_ACTION_ERROR`. Measured on small, briefly trained runs (100-step checks), the error
+was 0.15-0.28% of the width for DDPG (hidden 16-16 and 32-32) and 0.15% for SAC (32-32) on the
+reach test task, 0.06-0.16% for Gaussian MAPPO there (GRU 16, feed-forward 32), 0.05% for it on
+flocking-v0 (GRU 32), and 0 for a DDPG actor on flocking-v0 whose actions sat at the bounds; the 2%
+default leaves room for larger networks.
 """
 
 from __future__ import annotations
@@ -80,16 +123,27 @@ MAX_LOGIT_ERROR = 0.05
 relative to the range (max − min) of the float logits there: 5%. Relative because logit scales
 differ by orders of magnitude between runs (an untrained head spans ~0.01, a trained one ~20);
 the measured trained policy reached 1.1-1.2%."""
+MAX_ACTION_ERROR = 0.02
+"""Default bound on the largest absolute int8 − float action entry of a continuous actor over the
+check rollout, relative to the Box's width in that dimension: 2%."""
 FLOAT_NODES = ("dense_0/MatMul", "head/MatMul")
 """MatMul nodes the int8 export keeps in float32 (see the module docstring for why)."""
+GCN_FLOAT_NODES = ("embed_local/MatMul", "embed_msg/MatMul", "gate_*/MatMul", "head/MatMul")
+"""The same for a graph-encoder actor (``gate_*``: every round's edge gate)."""
+ENCODERS = ("mlp", "gcn")
+"""The trunk encoders export builds (``cnn`` is refused)."""
 FLOAT_TOLERANCE = 1e-4
 """Largest logit or state difference between the float ONNX model and the flax actor that export
 accepts (float32 rounding is ~1e-6; anything near this bound is a bug, not rounding)."""
 
 __all__ = [
+    "ENCODERS",
     "FLOAT_NODES",
     "FLOAT_TOLERANCE",
+    "GCN_FLOAT_NODES",
+    "HEADS",
     "MAX_ACTION_DISAGREEMENT",
+    "MAX_ACTION_ERROR",
     "MAX_LOGIT_ERROR",
     "OPSET",
     "ActorSpec",
@@ -98,8 +152,10 @@ __all__ = [
     "actor_spec",
     "build_onnx_model",
     "export_onnx",
+    "float_nodes",
     "greedy_actions",
     "main_export",
+    "numpy_action",
     "numpy_forward",
     "session",
     "time_per_robot",
@@ -111,18 +167,34 @@ class ExportError(RuntimeError):
 
 
 # ------------------------------------------------------------------------------------------ spec
+HEADS = ("categorical", "gaussian", "tanh")
+"""The action heads export builds: ``categorical`` ((Multi)Discrete logits and their argmax),
+``gaussian`` (a MAPPO/IPPO Box actor: the mean, clipped) and ``tanh`` (DDPG and SAC: ``center +
+half · tanh(head)``, clipped)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class ActorSpec:
-    """What the exported graph needs to know about an :class:`stigmax.nets.Actor` module.
+    """What the exported graph needs to know about an actor module.
 
     Attributes:
         obs_dim: observation width.
-        hidden: MLP width and GRU state size.
-        mlp_layers: Dense blocks before the GRU.
+        hidden: MLP width and GRU state size (the last MLP width for DDPG/SAC actors).
+        mlp_layers: Dense blocks before the GRU (or the head).
         activation: ``relu``, ``tanh``, ``elu`` or ``gelu`` (flax's tanh approximation).
         layer_norm: LayerNorms on the input, after each block and on the GRU output.
         recurrent: whether a GRU follows the MLP.
-        nvec: choices per sub-action.
+        nvec: choices per sub-action (categorical head; empty for a continuous one).
+        head: one of :data:`HEADS`.
+        low, high: the Box's bounds, flattened, one per action dimension (continuous heads; may be
+            infinite for ``gaussian``).
+        action_shape: the Box's shape (continuous heads); ``prod`` of it is ``len(low)``.
+        widths: the MLP's widths where they differ from ``(hidden,) * mlp_layers`` (DDPG/SAC).
+        encoder: one of :data:`ENCODERS`: ``mlp`` (``mlp_layers`` Dense blocks) or ``gcn`` (a
+            :class:`stigmax.nets.GraphEncoder` of ``mlp_layers`` message rounds of width
+            ``hidden``).
+        graph_layout: ``gcn`` only: ``(local_dim, msg_dim, N)`` with ``N`` the model's fixed swarm
+            size; ``obs_dim`` must be ``local_dim + msg_dim + 3N``.
     """
 
     obs_dim: int
@@ -131,7 +203,57 @@ class ActorSpec:
     activation: str
     layer_norm: bool
     recurrent: bool
-    nvec: tuple[int, ...]
+    nvec: tuple[int, ...] = ()
+    head: str = "categorical"
+    low: tuple[float, ...] = ()
+    high: tuple[float, ...] = ()
+    action_shape: tuple[int, ...] = ()
+    widths: tuple[int, ...] = ()
+    encoder: str = "mlp"
+    graph_layout: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.head not in HEADS:
+            raise ValueError(f"unknown head {self.head!r}; allowed: {', '.join(HEADS)}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"unknown encoder {self.encoder!r}; allowed: {', '.join(ENCODERS)}")
+        if self.encoder == "gcn":
+            layout = tuple(self.graph_layout)
+            if len(layout) != 3 or any(int(s) < 1 for s in layout):
+                raise ValueError(
+                    f"a gcn spec needs graph_layout (local_dim, msg_dim, N), three positive "
+                    f"sizes; got {layout!r}"
+                )
+            local_dim, msg_dim, n = layout
+            if self.obs_dim != local_dim + msg_dim + 3 * n:
+                raise ValueError(
+                    f"a gcn spec's obs_dim must be local_dim + msg_dim + 3N = {local_dim} + "
+                    f"{msg_dim} + 3*{n} = {local_dim + msg_dim + 3 * n}, got {self.obs_dim}"
+                )
+            if self.mlp_layers < 1:
+                raise ValueError(f"a gcn spec needs >= 1 message round, got {self.mlp_layers}")
+        elif self.graph_layout:
+            raise ValueError(f"graph_layout is for encoder 'gcn', not {self.encoder!r}")
+        if self.continuous:
+            if not self.low or len(self.low) != len(self.high):
+                raise ValueError(
+                    f"a {self.head} head needs low and high of one length, got "
+                    f"{len(self.low)} and {len(self.high)}"
+                )
+            if not all(h >= lo for lo, h in zip(self.low, self.high, strict=True)):
+                raise ValueError(f"Box bounds need high >= low, got {self.low} and {self.high}")
+        elif not self.nvec:
+            raise ValueError("a categorical head needs nvec")
+
+    @property
+    def continuous(self) -> bool:
+        """Whether the model outputs a Box action (``gaussian`` or ``tanh`` head)."""
+        return self.head != "categorical"
+
+    @property
+    def num_agents(self) -> int | None:
+        """The fixed swarm size ``N`` of a ``gcn`` model's rows; None (any batch) for an MLP."""
+        return int(self.graph_layout[2]) if self.encoder == "gcn" else None
 
     @property
     def state_size(self) -> int:
@@ -140,50 +262,145 @@ class ActorSpec:
 
     @property
     def num_logits(self) -> int:
-        """Width of the concatenated ``logits`` output."""
+        """Width of the concatenated ``logits`` output (0 for a continuous head)."""
         return int(sum(self.nvec))
 
+    @property
+    def action_dim(self) -> int:
+        """Width of the ``actions`` output: ``K`` sub-actions, or ``D`` Box dimensions."""
+        return len(self.low) if self.continuous else len(self.nvec)
 
-def actor_spec(actor: Any, obs_dim: int) -> ActorSpec:
-    """The :class:`ActorSpec` of a flax :class:`stigmax.nets.Actor` for observations of ``obs_dim``.
+    @property
+    def mlp_widths(self) -> tuple[int, ...]:
+        """The MLP blocks' widths."""
+        return self.widths or (self.hidden,) * self.mlp_layers
+
+
+def _box_bounds(
+    space: Any, dim: int
+) -> tuple[tuple[float, ...], tuple[float, ...], tuple[int, ...]]:
+    """Flattened ``(low, high, shape)`` of a Box ``space`` with ``dim`` entries.
+
+    Raises:
+        ExportError: if ``space`` is not a Box of ``dim`` entries.
+    """
+    from stigmax.core.spaces import Box
+
+    if not isinstance(space, Box):
+        raise ExportError(
+            f"a Gaussian actor over {dim} action dimensions needs the env's Box action space for "
+            f"its bounds; got {space!r} (pass action_space=env.action_space())"
+        )
+    shape = tuple(int(n) for n in space.shape)
+    low = np.broadcast_to(np.asarray(space.low, np.float32), shape).reshape(-1)
+    high = np.broadcast_to(np.asarray(space.high, np.float32), shape).reshape(-1)
+    if low.size != dim:
+        raise ExportError(
+            f"the actor's Gaussian head has {dim} action dimensions but the Box {shape} has "
+            f"{low.size}"
+        )
+    return tuple(float(x) for x in low), tuple(float(x) for x in high), shape
+
+
+def actor_spec(actor: Any, obs_dim: int, action_space: Any = None) -> ActorSpec:
+    """The :class:`ActorSpec` of an actor module for observations of ``obs_dim``.
+
+    Exportable actors: a :class:`stigmax.nets.Actor` (MLP or graph encoder, GRU or not) with a
+    categorical head, or with a Gaussian head (then ``action_space``, the env's Box, gives the bounds the mean
+    is clipped to, as the evaluation policy does); for a graph encoder (``gcn``) ``obs_dim`` also
+    fixes the model's swarm size ``N = (obs_dim - local_dim - msg_dim) / 3`` (the weights run on
+    any ``N``: pass another swarm's width to build its model); DDPG's
+    :class:`stigmax.algos.ddpg.DeterministicActor` and SAC's
+    :class:`stigmax.algos.sac.SquashedGaussianActor` (their own bounds; ``action_space`` is not
+    needed).
 
     Raises:
         ExportError: for a convolutional actor (``encoder='cnn'``, not built by the graph writer),
-            or a continuous-action (Gaussian-head) actor. The graph, its ``logits`` output,
-            the greedy-action check and the robot runtime all assume categorical sub-actions; a Box
-            policy is refused here, before anything is built or written, rather than failing later.
+            a graph-encoder actor whose ``obs_dim`` is not ``local_dim + msg_dim + 3N``, a Gaussian
+            actor without a matching Box ``action_space``, or an actor class export does
+            not know; before anything is built or written.
     """
-    if getattr(actor, "continuous_dim", None) is not None:
-        raise ExportError(
-            "continuous-action policies are not exportable yet: this run's actor has a Gaussian "
-            f"head over {actor.continuous_dim} action dimensions; ONNX export supports "
-            "(Multi)Discrete actors only"
+    from stigmax.algos.ddpg import DeterministicActor
+    from stigmax.algos.sac import SquashedGaussianActor
+    from stigmax.nets import Actor
+
+    if isinstance(actor, (DeterministicActor, SquashedGaussianActor)):
+        widths = tuple(int(w) for w in actor.hidden)
+        if not widths:
+            raise ExportError(f"{type(actor).__name__} without hidden layers is not exportable")
+        low = tuple(float(x) for x in actor.low)
+        high = tuple(float(x) for x in actor.high)
+        return ActorSpec(
+            obs_dim=int(obs_dim),
+            hidden=widths[-1],
+            mlp_layers=len(widths),
+            activation=str(actor.activation),
+            layer_norm=bool(actor.layer_norm),
+            recurrent=False,
+            head="tanh",
+            low=low,
+            high=high,
+            action_shape=(len(low),),
+            widths=widths,
         )
-    if getattr(actor, "encoder", "mlp") != "mlp":
+    if not isinstance(actor, Actor):
         raise ExportError(
-            f"convolutional policies are not exportable yet: this run's actor uses encoder "
-            f"{actor.encoder!r}; ONNX export builds MLP (+ GRU) actors only"
+            f"actors of class {type(actor).__name__} are not exportable: ONNX export builds "
+            "stigmax.nets.Actor (MAPPO/IPPO), DDPG's DeterministicActor and SAC's "
+            "SquashedGaussianActor"
         )
-    return ActorSpec(
+    encoder = getattr(actor, "encoder", "mlp")
+    if encoder not in ENCODERS:
+        kind = "convolutional policies" if encoder == "cnn" else f"{encoder!r}-encoder policies"
+        raise ExportError(
+            f"{kind} are not exportable yet: this run's actor uses encoder {encoder!r}; ONNX "
+            "export builds MLP and graph-encoder (gcn) actors, with or without a GRU, only"
+        )
+    graph: dict[str, Any] = {}
+    if encoder == "gcn":
+        layout = tuple(int(s) for s in getattr(actor, "graph_layout", ()))
+        if len(layout) != 3:
+            raise ExportError(
+                f"a gcn actor needs graph_layout (local_dim, msg_dim, num_agents), got {layout!r}"
+            )
+        local_dim, msg_dim, _ = layout
+        extra = int(obs_dim) - local_dim - msg_dim
+        if extra < 3 or extra % 3:
+            raise ExportError(
+                f"a gcn actor with local_dim {local_dim} and msg_dim {msg_dim} needs observations "
+                f"of width local_dim + msg_dim + 3N (N >= 1 agents), got {obs_dim}"
+            )
+        graph = dict(encoder="gcn", graph_layout=(local_dim, msg_dim, extra // 3))
+    common = dict(
         obs_dim=int(obs_dim),
         hidden=int(actor.hidden),
         mlp_layers=int(actor.mlp_layers),
         activation=str(actor.activation),
         layer_norm=bool(actor.layer_norm),
         recurrent=bool(actor.recurrent),
-        nvec=tuple(int(n) for n in actor.num_actions),
+        **graph,
     )
+    if actor.continuous_dim is not None:
+        low, high, shape = _box_bounds(action_space, int(actor.continuous_dim))
+        return ActorSpec(**common, head="gaussian", low=low, high=high, action_shape=shape)
+    return ActorSpec(**common, nvec=tuple(int(n) for n in actor.num_actions))
 
 
-def _inner(params: Mapping[str, Any]) -> Mapping[str, Any]:
-    """The ``{"trunk": ..., "head": ...}`` level of flax params, with or without ``"params"``."""
+def _layers(params: Mapping[str, Any]) -> tuple[Any, Any, Any]:
+    """``(torso, rnn or None, head Dense)`` params of an exportable actor, with or without the
+    ``"params"`` level: :class:`stigmax.nets.Actor` (``trunk``/``head``), DDPG's actor
+    (``torso``/``head``) or SAC's (``torso``/``mean_head``)."""
     p = params.get("params", params)
-    if "trunk" not in p or "head" not in p:
-        raise ValueError(
-            f"not Actor parameters: expected keys 'trunk' and 'head', got {sorted(p)} "
-            "(pass train_state.actor_params)"
-        )
-    return p
+    if "trunk" in p and "head" in p:
+        return p["trunk"]["torso"], p["trunk"].get("rnn"), p["head"]["Dense_0"]
+    if "torso" in p and "head" in p:
+        return p["torso"], None, p["head"]
+    if "torso" in p and "mean_head" in p:
+        return p["torso"], None, p["mean_head"]
+    raise ValueError(
+        f"not actor parameters: expected keys 'trunk' and 'head' (Actor), 'torso' and 'head' "
+        f"(DDPG) or 'torso' and 'mean_head' (SAC), got {sorted(p)} (pass train_state.actor_params)"
+    )
 
 
 def _np(x: Any) -> np.ndarray:
@@ -215,6 +432,42 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))  # no overflow warning for large |x|
 
 
+def _numpy_gcn(torso: Mapping[str, Any], x: np.ndarray, activation: str) -> np.ndarray:
+    """The :class:`stigmax.nets.GraphEncoder` in numpy: ``x [G*N, F] -> [G*N, H]`` (float64),
+    ``local_dim`` and ``msg_dim`` read from the embeddings' kernels, ``N`` from the width."""
+    local_dim = _np(torso["embed_local"]["kernel"]).shape[0]
+    msg_dim = _np(torso["embed_msg"]["kernel"]).shape[0]
+    rows, width = x.shape
+    extra = width - local_dim - msg_dim
+    n = extra // 3
+    if extra < 3 or extra % 3 or rows % n:
+        raise ValueError(
+            f"graph-encoder input {x.shape} is not whole swarms of rows local_dim + msg_dim + 3N "
+            f"wide (local_dim {local_dim}, msg_dim {msg_dim})"
+        )
+    x = x.reshape(rows // n, n, width)
+    o = local_dim + msg_dim
+    received = x[..., o : o + n]
+    edges = np.stack([x[..., o + n : o + 2 * n], x[..., o + 2 * n : o + 3 * n]], axis=-1)
+    weights = received / np.maximum(1.0, received.sum(-1, keepdims=True))
+
+    def dense(name: str, v: np.ndarray) -> np.ndarray:
+        return v @ _np(torso[name]["kernel"]) + _np(torso[name]["bias"])
+
+    h = dense("embed_local", x[..., :local_dim])
+    m = dense("embed_msg", x[..., local_dim:o])
+    layer = 0
+    while f"update_{layer}" in torso:
+        gate = _sigmoid(dense(f"gate_{layer}", edges))  # [G, Ni, Nj, H]
+        sent = dense(f"message_{layer}", m)  # [G, Nj, H]
+        agg = np.einsum("gij,gijh,gjh->gih", weights, gate, sent)
+        h = _activate(dense(f"update_{layer}", h) + agg, activation)
+        h = _layer_norm(h, torso.get(f"norm_{layer}"))
+        m = h
+        layer += 1
+    return h.reshape(rows, -1)
+
+
 def numpy_forward(
     params: Mapping[str, Any],
     obs: np.ndarray,
@@ -229,22 +482,30 @@ def numpy_forward(
     not) is read from the parameter tree; the activation is not stored there, so pass it. Computed
     in float64, returned as float32. ``h`` is ``[N, 0]`` (or ignored) for a feed-forward actor, and
     returned unchanged.
+
+    For a continuous actor the first output is the head's linear output: a Gaussian actor's mean,
+    the pre-``tanh`` output of a DDPG actor, a SAC actor's mean head (see :func:`numpy_action`).
+
+    A graph-encoder trunk (``embed_local`` in its parameters) needs whole swarms: ``obs [G·N, F]``,
+    ``G`` swarms of ``N`` rows, ``F = local_dim + msg_dim + 3N`` (see
+    :class:`stigmax.nets.GraphEncoder`); the embedding is computed per swarm.
     """
-    p = _inner(params)
-    trunk = p["trunk"]
-    torso = trunk["torso"]
+    torso, rnn, head = _layers(params)
     x = np.asarray(obs, np.float64)
-    x = _layer_norm(x, torso.get("input_norm"))
-    i = 0
-    while f"dense_{i}" in torso:
-        d = torso[f"dense_{i}"]
-        x = _activate(x @ _np(d["kernel"]) + _np(d["bias"]), activation)
-        x = _layer_norm(x, torso.get(f"norm_{i}"))
-        i += 1
+    if "embed_local" in torso:
+        x = _numpy_gcn(torso, x, activation)
+    else:
+        x = _layer_norm(x, torso.get("input_norm"))
+        i = 0
+        while f"dense_{i}" in torso:
+            d = torso[f"dense_{i}"]
+            x = _activate(x @ _np(d["kernel"]) + _np(d["bias"]), activation)
+            x = _layer_norm(x, torso.get(f"norm_{i}"))
+            i += 1
     h = np.asarray(h, np.float64)
     h_next = h
-    if "rnn" in trunk:
-        g = trunk["rnn"]["cell"]["gru"]
+    if rnn is not None:
+        g = rnn["cell"]["gru"]
         r = _sigmoid(x @ _np(g["ir"]["kernel"]) + _np(g["ir"]["bias"]) + h @ _np(g["hr"]["kernel"]))
         z = _sigmoid(x @ _np(g["iz"]["kernel"]) + _np(g["iz"]["bias"]) + h @ _np(g["hz"]["kernel"]))
         n = np.tanh(
@@ -253,10 +514,35 @@ def numpy_forward(
             + r * (h @ _np(g["hn"]["kernel"]) + _np(g["hn"]["bias"]))
         )
         h_next = (1.0 - z) * n + z * h
-        x = _layer_norm(h_next, trunk["rnn"].get("norm"))
-    head = p["head"]["Dense_0"]
+        x = _layer_norm(h_next, rnn.get("norm"))
     logits = x @ _np(head["kernel"]) + _np(head["bias"])
     return logits.astype(np.float32), h_next.astype(np.float32)
+
+
+def _box_action(spec: ActorSpec, out: np.ndarray) -> np.ndarray:
+    """The env action ``[N, D]`` of a continuous head's linear output, clipped to the Box."""
+    low = np.asarray(spec.low, np.float32)
+    high = np.asarray(spec.high, np.float32)
+    x = np.asarray(out, np.float64)
+    if spec.head == "tanh":
+        x = 0.5 * (high + low) + 0.5 * (high - low) * np.tanh(x)
+    return np.clip(x, low, high).astype(np.float32)
+
+
+def numpy_action(
+    spec: ActorSpec, params: Mapping[str, Any], obs: np.ndarray, h: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One actor step's greedy action in plain numpy: ``(actions [N, K or D], h_next [N, H])``.
+
+    What the exported model's ``actions`` output is: the argmax per sub-action (int64) for a
+    categorical head; for a continuous one (float32) the Gaussian's mean, or ``center + half ·
+    tanh(head)`` for a ``tanh`` head, clipped to ``[spec.low, spec.high]``: the deterministic
+    evaluation policy's action (:class:`stigmax.policies.learned.LearnedPolicy`), flattened.
+    """
+    out, h_next = numpy_forward(params, obs, h, activation=spec.activation)
+    if not spec.continuous:
+        return greedy_actions(out, spec.nvec), h_next
+    return _box_action(spec, out), h_next
 
 
 def greedy_actions(logits: np.ndarray, nvec: Sequence[int]) -> np.ndarray:
@@ -327,6 +613,50 @@ class _Graph:
         raise ValueError(f"unknown activation {kind!r}; allowed: elu, gelu, relu, tanh")
 
 
+def _gcn_graph(g: _Graph, spec: ActorSpec, torso: Mapping[str, Any]) -> str:
+    """The :class:`stigmax.nets.GraphEncoder` nodes on ``obs [N, F]``; returns ``[N, hidden]``."""
+    local_dim, msg_dim, n = (int(s) for s in spec.graph_layout)
+    o = local_dim + msg_dim
+    axis1 = g.const("gcn.axis1", np.array([1], np.int64))
+    axis2 = g.const("gcn.axis2", np.array([2], np.int64))
+
+    def cols(lo: int, hi: int, name: str) -> str:
+        start = g.const(f"{name}.start", np.array([lo], np.int64))
+        end = g.const(f"{name}.end", np.array([hi], np.int64))
+        return g.op("Slice", ["obs", start, end, axis1], f"{name}/Slice")
+
+    local = cols(0, local_dim, "local")
+    msg = cols(local_dim, o, "msg")
+    received = cols(o, o + n, "received")  # [N_i, N_j]
+    quality = g.op("Unsqueeze", [cols(o + n, o + 2 * n, "quality"), axis2], "quality/Unsqueeze")
+    proximity = g.op(
+        "Unsqueeze", [cols(o + 2 * n, o + 3 * n, "proximity"), axis2], "proximity/Unsqueeze"
+    )
+    edges = g.op("Concat", [quality, proximity], "edges", axis=2)  # [N_i, N_j, 2]
+    degree = g.op("ReduceSum", [received, axis1], "degree", keepdims=1)
+    one = g.const("gcn.one", np.array(1.0, np.float32))
+    denom = g.op("Max", [degree, one], "degree/Max")
+    weights = g.op("Div", [received, denom], "weights")  # the mean over received messages
+    weights = g.op("Unsqueeze", [weights, axis2], "weights/Unsqueeze")  # [N_i, N_j, 1]
+
+    def dense(x: str, name: str) -> str:
+        return g.dense(x, torso[name]["kernel"], torso[name]["bias"], name)
+
+    h = dense(local, "embed_local")
+    m = dense(msg, "embed_msg")
+    for layer in range(spec.mlp_layers):
+        gate = g.op("Sigmoid", [dense(edges, f"gate_{layer}")], f"gate_{layer}/Sigmoid")
+        sent = dense(m, f"message_{layer}")  # [N_j, H], broadcast over i
+        gated = g.op("Mul", [gate, weights], f"agg_{layer}/weights")
+        terms = g.op("Mul", [gated, sent], f"agg_{layer}/sent")
+        agg = g.op("ReduceSum", [terms, axis1], f"agg_{layer}", keepdims=0)  # [N_i, H]
+        pre = g.op("Add", [dense(h, f"update_{layer}"), agg], f"round_{layer}/Add")
+        h = g.activation(pre, spec.activation, f"round_{layer}/act")
+        h = g.layer_norm(h, torso.get(f"norm_{layer}"), f"norm_{layer}")
+        m = h
+    return h
+
+
 def build_onnx_model(
     spec: ActorSpec, params: Mapping[str, Any], metadata: Mapping[str, str] | None = None
 ) -> Any:
@@ -334,23 +664,30 @@ def build_onnx_model(
 
     The GRU's three input projections are one ``[F, 3H]`` MatMul and its three recurrent ones one
     ``[H, 3H]`` MatMul, split afterwards: fewer, larger matrix products run faster on small CPUs
-    and quantize with one scale each.
+    and quantize with one scale each. A continuous head (``spec.continuous``) ends in the Box
+    action instead of logits (``tanh`` and rescaling for a ``tanh`` head, then ``Min``/``Max`` with
+    the bounds). A ``gcn`` spec's batch axis is its fixed swarm size ``N`` (module docstring).
     """
-    from onnx import TensorProto, checker, helper
+    from onnx import TensorProto, helper
 
-    p = _inner(params)
-    trunk = p["trunk"]
-    torso = trunk["torso"]
+    torso, rnn, head = _layers(params)
     g = _Graph()
-    x = g.layer_norm("obs", torso.get("input_norm"), "input_norm")
-    for i in range(spec.mlp_layers):
+    if spec.encoder == "gcn":
+        if "embed_local" not in torso:
+            raise ValueError("a gcn spec needs GraphEncoder parameters (trunk/torso/embed_local)")
+        x = _gcn_graph(g, spec, torso)
+    else:
+        x = g.layer_norm("obs", torso.get("input_norm"), "input_norm")
+    for i in range(spec.mlp_layers if spec.encoder == "mlp" else 0):
         d = torso[f"dense_{i}"]
         x = g.dense(x, d["kernel"], d["bias"], f"dense_{i}")
         x = g.activation(x, spec.activation, f"act_{i}")
         x = g.layer_norm(x, torso.get(f"norm_{i}"), f"norm_{i}")
     hid = spec.hidden
     if spec.recurrent:
-        gru = trunk["rnn"]["cell"]["gru"]
+        if rnn is None:
+            raise ValueError("a recurrent spec needs GRU parameters (trunk/rnn); got none")
+        gru = rnn["cell"]["gru"]
         w_x = np.concatenate([_np(gru[k]["kernel"]) for k in ("ir", "iz", "in")], axis=1)
         b_x = np.concatenate([_np(gru[k]["bias"]) for k in ("ir", "iz", "in")])
         w_h = np.concatenate([_np(gru[k]["kernel"]) for k in ("hr", "hz", "hn")], axis=1)
@@ -370,11 +707,56 @@ def build_onnx_model(
         diff = g.op("Sub", ["h_in", n], "gru/h_minus_n")
         h_new = g.op("Add", [n, g.op("Mul", [z, diff], "gru/z_diff")], "gru/h_new")
         g.nodes.append(helper.make_node("Identity", [h_new], ["h_out"], name="h_out"))
-        x = g.layer_norm(h_new, trunk["rnn"].get("norm"), "gru_norm")
+        x = g.layer_norm(h_new, rnn.get("norm"), "gru_norm")
     else:
         g.nodes.append(helper.make_node("Identity", ["h_in"], ["h_out"], name="h_out"))
-    head = p["head"]["Dense_0"]
     flat = g.dense(x, head["kernel"], head["bias"], "head")
+    f32 = TensorProto.FLOAT
+    rows: int | str = spec.num_agents or "N"
+    inputs = [
+        helper.make_tensor_value_info("obs", f32, [rows, spec.obs_dim]),
+        helper.make_tensor_value_info("h_in", f32, [rows, spec.state_size]),
+    ]
+    meta = {
+        "obs_dim": str(spec.obs_dim),
+        "hidden": str(spec.state_size),
+        "recurrent": str(spec.recurrent).lower(),
+        "activation": spec.activation,
+        "layer_norm": str(spec.layer_norm).lower(),
+        "encoder": spec.encoder,
+    }
+    if spec.encoder == "gcn":
+        meta.update(
+            graph_layout=",".join(str(s) for s in spec.graph_layout),
+            num_agents=str(spec.num_agents),
+            gcn_rounds=str(spec.mlp_layers),
+            rows="one swarm of num_agents robots in agent order: row i is robot i's step",
+        )
+    if spec.continuous:
+        low, high = np.asarray(spec.low, np.float32), np.asarray(spec.high, np.float32)
+        act = flat
+        if spec.head == "tanh":
+            t = g.op("Tanh", [flat], "squash/Tanh")
+            half = g.const("squash.half", (0.5 * (high - low)).astype(np.float32))
+            center = g.const("squash.center", (0.5 * (high + low)).astype(np.float32))
+            act = g.op("Add", [g.op("Mul", [t, half], "squash/Mul"), center], "squash/Add")
+        act = g.op("Min", [act, g.const("clip.high", high)], "clip/Min")
+        act = g.op("Max", [act, g.const("clip.low", low)], "clip/Max")
+        g.nodes.append(helper.make_node("Identity", [act], ["actions"], name="actions"))
+        outputs = [
+            helper.make_tensor_value_info("actions", f32, [rows, spec.action_dim]),
+            helper.make_tensor_value_info("h_out", f32, [rows, spec.state_size]),
+        ]
+        meta.update(
+            action_head=spec.head,
+            action_dim=str(spec.action_dim),
+            action_shape=",".join(str(n) for n in spec.action_shape),
+            action_low=",".join(repr(float(x)) for x in low),
+            action_high=",".join(repr(float(x)) for x in high),
+            mlp_widths=",".join(str(w) for w in spec.mlp_widths),
+        )
+        doc = "stigmax actor step: (obs, h_in) -> (actions, h_out); see stigmax.export"
+        return _finish_model(g, inputs, outputs, doc, meta, metadata)
     g.nodes.append(helper.make_node("Identity", [flat], ["logits"], name="logits"))
     parts, start = [], 0
     for k, n_k in enumerate(spec.nvec):
@@ -385,42 +767,41 @@ def build_onnx_model(
         parts.append(g.op("ArgMax", [part], f"action{k}/ArgMax", axis=1, keepdims=1))
         start += n_k
     g.nodes.append(helper.make_node("Concat", parts, ["actions"], name="actions", axis=1))
-
-    f32 = TensorProto.FLOAT
-    graph = helper.make_graph(
-        g.nodes,
-        "stigmax_actor_step",
-        [
-            helper.make_tensor_value_info("obs", f32, ["N", spec.obs_dim]),
-            helper.make_tensor_value_info("h_in", f32, ["N", spec.state_size]),
-        ],
-        [
-            helper.make_tensor_value_info("logits", f32, ["N", spec.num_logits]),
-            helper.make_tensor_value_info("h_out", f32, ["N", spec.state_size]),
-            helper.make_tensor_value_info("actions", TensorProto.INT64, ["N", len(spec.nvec)]),
-        ],
-        g.inits,
+    outputs = [
+        helper.make_tensor_value_info("logits", f32, [rows, spec.num_logits]),
+        helper.make_tensor_value_info("h_out", f32, [rows, spec.state_size]),
+        helper.make_tensor_value_info("actions", TensorProto.INT64, [rows, len(spec.nvec)]),
+    ]
+    meta.update(
+        action_nvec=",".join(str(n) for n in spec.nvec),
+        logits_split="concatenated per sub-action in action_nvec order",
     )
+    doc = "stigmax actor step: (obs, h_in) -> (logits, h_out, actions); see stigmax.export"
+    return _finish_model(g, inputs, outputs, doc, meta, metadata)
+
+
+def _finish_model(
+    g: _Graph,
+    inputs: list[Any],
+    outputs: list[Any],
+    doc: str,
+    meta: dict[str, str],
+    metadata: Mapping[str, str] | None,
+) -> Any:
+    """The checked ``ModelProto`` of ``g`` with its interface and metadata (``metadata`` last)."""
+    from onnx import checker, helper
+
+    graph = helper.make_graph(g.nodes, "stigmax_actor_step", inputs, outputs, g.inits)
     model = helper.make_model(
         graph,
         opset_imports=[helper.make_opsetid("", OPSET)],
         producer_name="stigmax",
-        doc_string="stigmax actor step: (obs, h_in) -> (logits, h_out, actions); see stigmax.export",
+        doc_string=doc,
     )
     model.ir_version = (
         8  # not the newest IR: older onnxruntime builds refuse IR versions they predate
     )
-    meta = {
-        "obs_dim": str(spec.obs_dim),
-        "hidden": str(spec.state_size),
-        "recurrent": str(spec.recurrent).lower(),
-        "activation": spec.activation,
-        "layer_norm": str(spec.layer_norm).lower(),
-        "action_nvec": ",".join(str(n) for n in spec.nvec),
-        "logits_split": "concatenated per sub-action in action_nvec order",
-        **dict(metadata or {}),
-    }
-    helper.set_model_props(model, meta)
+    helper.set_model_props(model, {**meta, **dict(metadata or {})})
     checker.check_model(model)
     return model
 
@@ -444,24 +825,67 @@ def session(model: Any, threads: int = 1) -> Any:
     )
 
 
-def _run(sess: Any, obs: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    logits, h_out = sess.run(["logits", "h_out"], {"obs": obs, "h_in": h})
-    return logits, h_out
+def _run(
+    sess: Any, obs: np.ndarray, h: np.ndarray, out: str = "logits"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(out, h_out)`` of one call: ``out`` is ``logits`` (categorical) or ``actions`` (Box)."""
+    y, h_out = sess.run([out, "h_out"], {"obs": obs, "h_in": h})
+    return y, h_out
+
+
+def _main_output(sess: Any) -> str:
+    """``logits`` for a categorical model, ``actions`` for a continuous one (no logits)."""
+    names = {o.name for o in sess.get_outputs()}
+    return "logits" if "logits" in names else "actions"
+
+
+def _random_obs(
+    rng: np.random.Generator, rows: int, obs_dim: int, layout: Sequence[int] = ()
+) -> np.ndarray:
+    """Random float32 observations ``[rows, obs_dim]``; with a graph ``layout`` ``(local_dim,
+    msg_dim, N)`` and ``rows`` a multiple of ``N``, valid swarm rows: normal local and msg blocks, a
+    0/1 ``received`` block with an empty diagonal (every fourth row received nothing), link quality
+    and proximity in [0, 1]."""
+    obs = rng.standard_normal((rows, obs_dim)).astype(np.float32)
+    if not layout:
+        return obs
+    local_dim, msg_dim, n = (int(s) for s in layout)
+    o = local_dim + msg_dim
+    received = (rng.random((rows // n, n, n)) < 0.5).astype(np.float32)
+    received[:, np.arange(n), np.arange(n)] = 0.0
+    received[:, ::4] = 0.0
+    obs[:, o : o + n] = received.reshape(rows, n)
+    obs[:, o + n : o + 3 * n] = rng.random((rows, 2 * n), np.float32)
+    return obs
 
 
 def time_per_robot(sess: Any, obs_dim: int, hidden: int, repeats: int = 300) -> float:
-    """Median seconds of one inference for one robot (``N = 1``), after a warm-up."""
+    """Median seconds of one inference per robot, after a warm-up.
+
+    An MLP model is timed on one robot's row (``N = 1``), as a robot runs it. A graph-encoder
+    model (fixed batch axis ``N``, metadata ``graph_layout``) is timed on a whole swarm's rows (the
+    only input it takes; valid random graphs) and the swarm's median time divided by ``N`` is
+    returned: what each robot's own row costs when all ``N`` are computed at once.
+
+    Times what a robot fetches: ``logits`` and ``h_out`` of a categorical model, ``actions`` and
+    ``h_out`` of a continuous one.
+    """
+    out = _main_output(sess)
+    rows = sess.get_inputs()[0].shape[0]
+    rows = rows if isinstance(rows, int) and rows > 0 else 1
+    raw = sess.get_modelmeta().custom_metadata_map.get("graph_layout", "")
+    layout = tuple(int(s) for s in raw.split(",")) if raw and rows > 1 else ()
     rng = np.random.default_rng(0)
-    obs = rng.standard_normal((1, obs_dim)).astype(np.float32)
-    h = np.zeros((1, hidden), np.float32)
+    obs = _random_obs(rng, rows, obs_dim, layout)
+    h = np.zeros((rows, hidden), np.float32)
     for _ in range(20):
-        _run(sess, obs, h)
+        _run(sess, obs, h, out)
     times = np.empty(repeats)
     for i in range(repeats):
         t0 = time.perf_counter()
-        _run(sess, obs, h)
+        _run(sess, obs, h, out)
         times[i] = time.perf_counter() - t0
-    return float(np.median(times))
+    return float(np.median(times)) / rows
 
 
 # ------------------------------------------------------------------------------------------ report
@@ -474,8 +898,10 @@ class ExportReport:
         int8: whether ``path`` holds the quantized model.
         spec: the exported actor's shape.
         float_bytes: size of the float32 model (written or not).
-        float_us: float32 inference time per robot (one observation), µs, median, one thread.
-        float_max_error: largest |ONNX float − flax| over logits and states on random inputs.
+        float_us: float32 inference time per robot (one observation; a graph-encoder model's
+            swarm time / N), µs, median, one thread.
+        float_max_error: largest |ONNX float − flax| over logits (the actions of a continuous
+            actor) and states on random inputs.
         int8_bytes, int8_us: the same for the int8 model (None without ``int8``).
         check_steps: rollout steps of the int8 check (0 without ``int8``).
         agent_steps: alive agent-steps compared.
@@ -485,6 +911,11 @@ class ExportReport:
         relative_logit_error: ``max_logit_error / logit_range``, what the bound applies to.
         max_state_error: largest |int8 − float| hidden-state entry over the rollout.
         disagreement_bound, logit_error_bound: the bounds the check applied (the second relative).
+        max_action_error: continuous actors: largest |int8 − float| action entry over the rollout
+            (the four logit and disagreement fields stay None for them).
+        relative_action_error: the largest such error relative to its dimension's Box width (the
+            float actions' range where the Box is unbounded), what the bound applies to.
+        action_error_bound: the bound the check applied to it.
     """
 
     path: Path
@@ -504,18 +935,38 @@ class ExportReport:
     max_state_error: float | None = None
     disagreement_bound: float | None = None
     logit_error_bound: float | None = None
+    max_action_error: float | None = None
+    relative_action_error: float | None = None
+    action_error_bound: float | None = None
 
     def format(self) -> str:
         """A human-readable summary, one fact per line."""
         s = self.spec
+        if s.continuous:
+            shape = "x".join(map(str, s.action_shape))
+            actions = f"{s.head} Box {shape} in [{min(s.low):g}, {max(s.high):g}]"
+        else:
+            actions = "x".join(map(str, s.nvec))
+        hidden = f"hidden {s.hidden}" if not s.widths else f"mlp {'-'.join(map(str, s.widths))}"
+        if s.encoder == "gcn":
+            hidden += f", gcn {s.mlp_layers} rounds over a swarm of {s.num_agents}"
         lines = [
             f"wrote {self.path} ({'int8' if self.int8 else 'float32'})",
-            f"actor: obs {s.obs_dim}, hidden {s.hidden}, {'GRU' if s.recurrent else 'feed-forward'}"
-            f", actions {'x'.join(map(str, s.nvec))}",
+            f"actor: obs {s.obs_dim}, {hidden}, {'GRU' if s.recurrent else 'feed-forward'}"
+            f", actions {actions}",
             f"float32: {self.float_bytes} bytes, {self.float_us:.1f} us/robot, "
             f"max |onnx - flax| {self.float_max_error:.2e}",
         ]
-        if self.int8:
+        if self.int8 and s.continuous:
+            lines += [
+                f"int8:    {self.int8_bytes} bytes, {self.int8_us:.1f} us/robot",
+                f"check:   {self.check_steps} steps, {self.agent_steps} agent-steps, "
+                f"max action error {self.max_action_error:.4f} = "
+                f"{100 * (self.relative_action_error or 0):.2f}% of the Box width "
+                f"(bound {100 * (self.action_error_bound or 0):.2f}%), "
+                f"max state error {self.max_state_error:.4f}",
+            ]
+        elif self.int8:
             lines += [
                 f"int8:    {self.int8_bytes} bytes, {self.int8_us:.1f} us/robot",
                 f"check:   {self.check_steps} steps, {self.agent_steps} agent-steps, "
@@ -530,9 +981,23 @@ class ExportReport:
 
 
 # ------------------------------------------------------------------------------------------ checks
-def _flax_step(actor: Any, params: Any) -> Any:
+def _flax_step(actor: Any, params: Any, spec: ActorSpec | None = None) -> Any:
+    """Jitted ``(obs, h) -> (logits, carry)``; for a continuous ``spec`` ``(actions, carry)``, the
+    deterministic evaluation action (``dist.mode()``) clipped to the Box."""
     import jax
     import jax.numpy as jnp
+
+    if spec is not None and spec.continuous:
+        low = jnp.asarray(spec.low, jnp.float32)
+        high = jnp.asarray(spec.high, jnp.float32)
+
+        @jax.jit
+        def box_step(obs: Any, h: Any) -> tuple[Any, Any]:
+            no_reset = jnp.zeros((obs.shape[0],), bool)
+            carry, dist = actor.apply(params, h, obs, no_reset, method="step")
+            return jnp.clip(dist.mode().reshape(obs.shape[0], -1), low, high), carry
+
+        return box_step
 
     @jax.jit
     def step(obs: Any, h: Any) -> tuple[Any, Any]:
@@ -546,22 +1011,37 @@ def _flax_step(actor: Any, params: Any) -> Any:
 
 
 def _check_float(sess: Any, spec: ActorSpec, actor: Any, params: Any, seed: int) -> float:
-    """Largest |ONNX − flax| over logits and states: random batch, then a 20-step recurrence."""
-    step = _flax_step(actor, params)
+    """Largest |ONNX − flax| over logits (a continuous actor's actions) and states: random batch,
+    then a 20-step recurrence (one swarm of random graphs for a gcn actor)."""
+    step = _flax_step(actor, params, spec)
+    out = "actions" if spec.continuous else "logits"
     rng = np.random.default_rng(seed)
-    n = 16
+    n = spec.num_agents or 16  # a gcn model takes exactly one swarm
     err = 0.0
     h_o = np.zeros((n, spec.state_size), np.float32)
     h_f = h_o.copy()
     for _ in range(20):
-        obs = rng.standard_normal((n, spec.obs_dim)).astype(np.float32)
-        lo, h_o = _run(sess, obs, h_o)
+        obs = _random_obs(rng, n, spec.obs_dim, spec.graph_layout)
+        lo, h_o = _run(sess, obs, h_o, out)
         lf, h_f = (np.asarray(a) for a in step(obs, h_f))
         err = max(err, float(np.abs(lo - lf).max()), float(np.abs(h_o - h_f).max(initial=0.0)))
     return err
 
 
-def _quantize(src: Path, dst: Path) -> None:
+def float_nodes(spec: ActorSpec) -> tuple[str, ...]:
+    """The MatMul nodes of ``spec``'s graph that the int8 export keeps in float32."""
+    if spec.encoder != "gcn":
+        return FLOAT_NODES
+    names = []
+    for pattern in GCN_FLOAT_NODES:
+        if "*" in pattern:
+            names += [pattern.replace("*", str(k)) for k in range(spec.mlp_layers)]
+        else:
+            names.append(pattern)
+    return tuple(names)
+
+
+def _quantize(src: Path, dst: Path, keep_float: Sequence[str] = FLOAT_NODES) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     # onnxruntime logs a generic "consider pre-processing" warning on the root logger; the graph
@@ -575,7 +1055,7 @@ def _quantize(src: Path, dst: Path) -> None:
             str(dst),
             weight_type=QuantType.QInt8,
             op_types_to_quantize=["MatMul"],
-            nodes_to_exclude=list(FLOAT_NODES),
+            nodes_to_exclude=list(keep_float),
             per_channel=True,
             extra_options={"MatMulConstBOnly": True},
         )
@@ -583,11 +1063,22 @@ def _quantize(src: Path, dst: Path) -> None:
         root.setLevel(level)
 
 
+def _rows_q(
+    sess: Any, spec: ActorSpec, obs: np.ndarray, h: np.ndarray, out: str
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The int8 model's outputs for a swarm's rows: one robot per call (an MLP model, as on a
+    robot), or the whole swarm in one call (a gcn model, which takes only that)."""
+    if spec.num_agents is not None:
+        return [_run(sess, obs, h, out)]
+    return [_run(sess, obs[i : i + 1], h[i : i + 1], out) for i in range(obs.shape[0])]
+
+
 def _compare_rollout(
     setup: Any, sess_f: Any, sess_q: Any, spec: ActorSpec, steps: int, seed: int
 ) -> dict[str, float]:
     """Drives the run's env (last curriculum stage) with the float model's greedy actions and feeds
-    the same observations to the int8 model, one agent per call; each keeps its own hidden state."""
+    the same observations to the int8 model, one agent per call (the whole swarm for a gcn
+    model); each keeps its own hidden state."""
     import jax
     import jax.numpy as jnp
 
@@ -610,7 +1101,7 @@ def _compare_rollout(
         alive = np.asarray(env.alive_of(state))
         obs_np = np.asarray(obs, np.float32)
         lf, h_f = _run(sess_f, obs_np, h_f)
-        rows = [_run(sess_q, obs_np[i : i + 1], h_q[i : i + 1]) for i in range(n)]
+        rows = _rows_q(sess_q, spec, obs_np, h_q, "logits")
         lq = np.concatenate([r[0] for r in rows])
         h_q = np.concatenate([r[1] for r in rows])
         act_f = greedy_actions(lf, spec.nvec)
@@ -638,6 +1129,64 @@ def _compare_rollout(
     }
 
 
+def _compare_rollout_box(
+    setup: Any, sess_f: Any, sess_q: Any, spec: ActorSpec, steps: int, seed: int
+) -> dict[str, float]:
+    """:func:`_compare_rollout` for a continuous actor: the env is driven by the float model's
+    actions; the largest |int8 − float| action entry, absolute and relative to its dimension's Box
+    width (the float actions' range over the rollout where the Box is unbounded)."""
+    import jax
+    import jax.numpy as jnp
+
+    env = setup.env
+    trainer = setup.trainer
+    last = jnp.asarray(trainer.tables.num_stages - 1, jnp.int32)
+    env_params = jax.tree_util.tree_map(np.asarray, trainer.stage_params(last))
+    reset = jax.jit(env.reset)
+    step = jax.jit(env.step)
+    key = jax.random.PRNGKey(seed)
+    key, k0 = jax.random.split(key)
+    obs, state = reset(k0, env_params)
+    n = env.num_agents
+    d = spec.action_dim
+    h_f = np.zeros((n, spec.state_size), np.float32)
+    h_q = h_f.copy()
+    total = 0
+    state_err = 0.0
+    err = np.zeros(d)  # largest |int8 - float| per action dimension
+    lo, hi = np.full(d, np.inf), np.full(d, -np.inf)
+    for _ in range(steps):
+        alive = np.asarray(env.alive_of(state))
+        obs_np = np.asarray(obs, np.float32)
+        af, h_f = _run(sess_f, obs_np, h_f, "actions")
+        rows = _rows_q(sess_q, spec, obs_np, h_q, "actions")
+        aq = np.concatenate([r[0] for r in rows])
+        h_q = np.concatenate([r[1] for r in rows])
+        total += int(alive.sum())
+        if alive.any():
+            err = np.maximum(err, np.abs(af - aq)[alive].max(axis=0))
+            lo, hi = np.minimum(lo, af[alive].min(axis=0)), np.maximum(hi, af[alive].max(axis=0))
+            if spec.state_size:
+                state_err = max(state_err, float(np.abs(h_f - h_q)[alive].max()))
+        key, k = jax.random.split(key)
+        actions = jnp.asarray(af.reshape((n, *spec.action_shape)), jnp.float32)
+        obs, state, _, _, _, info = step(k, state, actions, env_params)
+        if bool(info["episode_done"]):
+            h_f = np.zeros_like(h_f)
+            h_q = np.zeros_like(h_q)
+    width = np.asarray(spec.high, np.float64) - np.asarray(spec.low, np.float64)
+    seen = np.where(hi >= lo, hi - lo, 0.0)
+    scale = np.where(np.isfinite(width), width, seen)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(scale > 0, err / scale, np.where(err > 0, np.inf, 0.0))
+    return {
+        "agent_steps": total,
+        "action_error": float(err.max(initial=0.0)),
+        "relative_action_error": float(rel.max(initial=0.0)),
+        "state_error": state_err,
+    }
+
+
 # ------------------------------------------------------------------------------------------ export
 def export_onnx(
     run_dir: str | Path,
@@ -648,8 +1197,12 @@ def export_onnx(
     seed: int = 0,
     max_disagreement: float = MAX_ACTION_DISAGREEMENT,
     max_logit_error: float = MAX_LOGIT_ERROR,
+    max_action_error: float = MAX_ACTION_ERROR,
 ) -> ExportReport:
     """Exports the latest checkpoint of a run's actor to ONNX at ``path``.
+
+    Categorical MAPPO/IPPO actors export logits and greedy actions; Box actors (MAPPO/IPPO's
+    Gaussian head, DDPG, SAC) their deterministic evaluation action (see the module docstring).
 
     The float model is always built and checked against the flax actor (random inputs and a
     20-step recurrence, within :data:`FLOAT_TOLERANCE`). With ``int8`` the dynamically quantized
@@ -666,13 +1219,15 @@ def export_onnx(
         max_disagreement: largest accepted share of differing greedy joint actions.
         max_logit_error: largest accepted logit difference, as a share of the float logits'
             range over the check rollout.
+        max_action_error: continuous actors: largest accepted action difference, as a share of
+            the Box's width in that dimension.
 
     Returns:
         An :class:`ExportReport`.
 
     Raises:
-        ExportError: the float model does not match flax, or the int8 model exceeds a bound;
-            nothing is written then.
+        ExportError: the actor is not exportable (see :func:`actor_spec`), the float model does not
+            match flax, or the int8 model exceeds a bound; nothing is written then.
         ValueError: not a run directory, or ``check_steps < 1`` with ``int8``.
     """
     import onnx
@@ -685,7 +1240,7 @@ def export_onnx(
     setup, ts = load_run(run_dir)
     actor, params = setup.trainer.actor, ts.actor_params
     obs_dim = int(setup.env.observation_space().shape[-1])
-    spec = actor_spec(actor, obs_dim)
+    spec = actor_spec(actor, obs_dim, setup.env.action_space())
     params_np = _to_numpy(params)
     meta = {"env": str(setup.config["env"]), "source_run": str(run_dir.resolve())}
     meta.update(_sim_params_meta(setup.env))
@@ -713,10 +1268,14 @@ def export_onnx(
     with tempfile.TemporaryDirectory(prefix="stigmax-export-") as tmp:
         src, dst = Path(tmp) / "float.onnx", Path(tmp) / "int8.onnx"
         src.write_bytes(float_bytes)
-        _quantize(src, dst)
+        _quantize(src, dst, float_nodes(spec))
         q_model = onnx.load(str(dst))
     q_meta = {p.key: p.value for p in q_model.metadata_props}
     sess_q = session(q_model)
+    if spec.continuous:
+        return _accept_box_int8(
+            report, setup, sess_f, sess_q, q_model, q_meta, check_steps, seed, max_action_error
+        )
     stats = _compare_rollout(setup, sess_f, sess_q, spec, check_steps, seed)
     report.int8_us = 1e6 * time_per_robot(sess_q, spec.obs_dim, spec.state_size)
     report.check_steps = check_steps
@@ -747,7 +1306,7 @@ def export_onnx(
             + ". Export the float32 model instead (drop --int8)."
         )
     q_meta.update(
-        quantization="dynamic int8 (onnxruntime), float32: " + ", ".join(FLOAT_NODES),
+        quantization="dynamic int8 (onnxruntime), float32: " + ", ".join(float_nodes(spec)),
         int8_action_disagreement=f"{stats['disagreement']:.6f}",
         int8_max_logit_error=f"{stats['logit_error']:.6f}",
         int8_check_steps=str(check_steps),
@@ -756,6 +1315,51 @@ def export_onnx(
     q_bytes = q_model.SerializeToString()
     report.int8_bytes = len(q_bytes)
     atomic_write_bytes(path, q_bytes)
+    return report
+
+
+def _accept_box_int8(
+    report: ExportReport,
+    setup: Any,
+    sess_f: Any,
+    sess_q: Any,
+    q_model: Any,
+    q_meta: dict[str, str],
+    check_steps: int,
+    seed: int,
+    max_action_error: float,
+) -> ExportReport:
+    """The int8 check of a continuous actor (:func:`_compare_rollout_box`); writes the model to
+    ``report.path`` if it passes, else raises :class:`ExportError`."""
+    import onnx
+
+    spec = report.spec
+    stats = _compare_rollout_box(setup, sess_f, sess_q, spec, check_steps, seed)
+    report.int8_us = 1e6 * time_per_robot(sess_q, spec.obs_dim, spec.state_size)
+    report.check_steps = check_steps
+    report.agent_steps = int(stats["agent_steps"])
+    report.max_action_error = stats["action_error"]
+    report.relative_action_error = stats["relative_action_error"]
+    report.max_state_error = stats["state_error"]
+    report.action_error_bound = max_action_error
+    if not stats["relative_action_error"] <= max_action_error:
+        raise ExportError(
+            "int8 model refused, nothing written: "
+            f"max action error {stats['action_error']:.4g} is "
+            f"{100 * stats['relative_action_error']:.2f}% of the Box width over "
+            f"{report.agent_steps} agent-steps (allowed {100 * max_action_error:.2f}%). "
+            "Export the float32 model instead (drop --int8)."
+        )
+    q_meta.update(
+        quantization="dynamic int8 (onnxruntime), float32: " + ", ".join(float_nodes(spec)),
+        int8_max_action_error=f"{stats['action_error']:.6f}",
+        int8_relative_action_error=f"{stats['relative_action_error']:.6f}",
+        int8_check_steps=str(check_steps),
+    )
+    onnx.helper.set_model_props(q_model, q_meta)
+    q_bytes = q_model.SerializeToString()
+    report.int8_bytes = len(q_bytes)
+    atomic_write_bytes(report.path, q_bytes)
     return report
 
 
@@ -805,6 +1409,13 @@ def main_export(argv: Sequence[str] | None = None) -> int:
         help="largest accepted logit difference as a share of the float logit range "
         "(default %(default)s)",
     )
+    parser.add_argument(
+        "--max-action-error",
+        type=float,
+        default=MAX_ACTION_ERROR,
+        help="continuous actors: largest accepted int8 action difference as a share of the "
+        "Box width (default %(default)s)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the checks")
     args = parser.parse_args(list(argv) if argv is not None else None)
     try:
@@ -816,6 +1427,7 @@ def main_export(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             max_disagreement=args.max_disagreement,
             max_logit_error=args.max_logit_error,
+            max_action_error=args.max_action_error,
         )
     except (ExportError, ValueError) as err:
         print(f"stigmax export: {err}", file=sys.stderr)

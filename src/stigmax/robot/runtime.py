@@ -561,7 +561,9 @@ class OnnxPolicy:
     """A policy exported by :func:`stigmax.export.export_onnx`, run with onnxruntime.
 
     Keeps the GRU state between calls (``h_out`` fed back as ``h_in``); :meth:`reset` zeroes it,
-    as the simulator does at an episode start. Greedy: the model's ``actions`` output.
+    as the simulator does at an episode start. Greedy: the model's ``actions`` output (int64
+    sub-actions; float32 Box actions, already clipped, for a continuous-action export, which has
+    no logits).
 
     Args:
         path: the ``.onnx`` file.
@@ -579,7 +581,13 @@ class OnnxPolicy:
         meta = self.session.get_modelmeta().custom_metadata_map
         self.obs_dim = int(meta.get("obs_dim", self.session.get_inputs()[0].shape[1]))
         self.hidden = int(meta.get("hidden", self.session.get_inputs()[1].shape[1]))
-        self.nvec = tuple(int(n) for n in meta.get("action_nvec", "5,2").split(","))
+        self.continuous = "action_head" in meta
+        """Whether the model outputs a Box action (a DDPG, SAC or Gaussian MAPPO export)."""
+        self.nvec = (
+            ()
+            if self.continuous
+            else tuple(int(n) for n in meta.get("action_nvec", "5,2").split(","))
+        )
         self.h = np.zeros((1, self.hidden), np.float32)
         self.logits: np.ndarray | None = None
         raw = meta.get("sim_params")
@@ -595,6 +603,10 @@ class OnnxPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Greedy action for one observation; advances the hidden state. Keeps :attr:`logits`."""
         x = np.asarray(obs, np.float32).reshape(1, self.obs_dim)
+        if self.continuous:
+            h, actions = self.session.run(["h_out", "actions"], {"obs": x, "h_in": self.h})
+            self.h = h
+            return actions[0]
         logits, h, actions = self.session.run(
             ["logits", "h_out", "actions"], {"obs": x, "h_in": self.h}
         )
