@@ -35,6 +35,7 @@ _SCENARIO_MODULES = (
     "stigmax.scenarios.flocking",
     "stigmax.scenarios.search_track",
     "stigmax.scenarios.boxes",
+    "stigmax.scenarios.urban",
 )
 
 
