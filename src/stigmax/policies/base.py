@@ -73,7 +73,7 @@ def make_policy(name: str, env: MultiAgentEnv, **kwargs: Any) -> Policy:
         ValueError: for an unknown name or a policy that does not support this scenario.
     """
     # Importing the modules fills the table; kept lazy so `import stigmax` stays light.
-    from stigmax.policies import boxes, flocking, foraging, search_track  # noqa: F401
+    from stigmax.policies import boxes, flocking, foraging, search_track, urban  # noqa: F401
     from stigmax.train import is_run_dir, load_policy
 
     if name not in _POLICIES and is_run_dir(name):
@@ -88,7 +88,7 @@ def make_policy(name: str, env: MultiAgentEnv, **kwargs: Any) -> Policy:
 
 def list_policies() -> list[str]:
     """Names accepted by :func:`make_policy`."""
-    from stigmax.policies import boxes, flocking, foraging, search_track  # noqa: F401
+    from stigmax.policies import boxes, flocking, foraging, search_track, urban  # noqa: F401
 
     return sorted(_POLICIES)
 

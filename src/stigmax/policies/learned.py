@@ -98,11 +98,19 @@ class LearnedPolicy(Policy):
     def init_carry(self, num_agents: int) -> Array:
         return self.actor.initialize_carry(num_agents)
 
-    def act(self, key: Array, obs: Array, carry: Array) -> tuple[Array, Array]:
+    def act_raw(self, key: Array, obs: Array, carry: Array) -> tuple[Array, Array]:
+        """The head's actions before the env's conversion: ``(N, K)`` sub-actions of a
+        categorical head, ``(N, D)`` unclipped values of a Gaussian one.
+
+        A composite policy whose module was trained in another action mode of the env (the
+        hierarchical urban policy's coarse options, acting in the command-mode env) reads these."""
         # Episode starts are handled by reset_carry (the rollout's convention), so no reset here.
         no_reset = jnp.zeros((obs.shape[0],), bool)
         if self.obs_width is not None:
             obs = obs[..., : self.obs_width]
         carry, dist = self.actor.apply(self.params, carry, obs, no_reset, method="step")
-        actions = dist.mode() if self.deterministic else dist.sample(key)
+        return (dist.mode() if self.deterministic else dist.sample(key)), carry
+
+    def act(self, key: Array, obs: Array, carry: Array) -> tuple[Array, Array]:
+        actions, carry = self.act_raw(key, obs, carry)
         return env_actions(self._space, actions), carry
