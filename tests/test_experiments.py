@@ -755,3 +755,27 @@ def test_nan_metrics_survive_the_table_and_are_left_out_of_means_and_tests(tmp_p
     report = write_report(exp, tmp_path, table).read_text()
     assert "| rules | 5 | 1.05 [" in report and "failed" not in report
     assert (tmp_path / "figures" / "policies_1_cumulative.png").is_file()
+
+
+def test_policy_env_overrides_apply_to_that_policys_cells_only(pick_registered: str) -> None:
+    """A training's or controller's ``env`` joins its own cells' overrides (over the study's);
+    other policies' cells and their ids are unchanged, and a bad value is refused by name."""
+    plain_raw = controller_raw(ab={"policy": "test_pick", "modules": {"first": "a", "second": "b"}})
+    plain_raw["studies"][0]["factors"]["policy"] = ["ab", "a", "rules"]
+    raw = copy.deepcopy(plain_raw)
+    raw["controllers"]["ab"]["env"] = {"num_agents": 3}
+    raw["training"]["a"]["env"] = {"max_steps": 7}
+    exp, plain = parse(copy.deepcopy(raw)), parse(copy.deepcopy(plain_raw))
+    by_policy = {c.policy: c for c in exp.cells()}
+    assert by_policy["ab"].overrides["num_agents"] == 3
+    assert by_policy["a"].overrides["max_steps"] == 7
+    assert by_policy["ab"].overrides["max_steps"] == plain.cells()[0].overrides["max_steps"] != 7
+    assert exp.controllers["ab"].env == {"num_agents": 3}
+    rules = {c.cell_id for c in exp.cells() if c.policy == "rules"}
+    assert rules == {c.cell_id for c in plain.cells() if c.policy == "rules"}
+    assert {c.cell_id for c in plain.cells() if c.policy == "a"}.isdisjoint(
+        c.cell_id for c in exp.cells() if c.policy == "a"
+    )
+    raw["training"]["a"]["env"] = {"max_steps": -1}
+    with pytest.raises(ValueError, match="max_steps"):
+        parse(raw)

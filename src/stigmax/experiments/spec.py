@@ -16,6 +16,7 @@ An experiment is a YAML mapping (``configs/experiments/*.yaml``)::
         factors: {train_pheromone: on, curriculum: off}   # columns the results table carries
         deterministic: true              # greedy at evaluation (false: sample, as in training)
         threshold: 40                    # report the env steps to reach it (training_report)
+        env: {}                          # env overrides of its cells, over the study's (urban: comm_rounds)
     controllers:                         # composite policies: a registered factory and its modules
       ppo_ppo:
         policy: boxes_fsm                # registered: make_policy(policy, env, **built modules)
@@ -76,8 +77,17 @@ ALIASES = {"swarm_size": "num_agents", "pheromone": "pheromone_enabled"}
 TOP_KEYS = ("name", "description", "source", "env", "env_config", "seed", "episodes", "alpha")
 TOP_KEYS += ("training", "controllers", "training_report", "quick", "studies")
 TRAINING_REPORT_KEYS = ("eval_metric", "stability_metric", "drop_threshold", "threshold_metric")
-TRAINING_KEYS = ("config", "set", "seeds", "factors", "description", "deterministic", "threshold")
-CONTROLLER_KEYS = ("policy", "modules", "factors", "description")
+TRAINING_KEYS = (
+    "config",
+    "set",
+    "seeds",
+    "factors",
+    "description",
+    "deterministic",
+    "threshold",
+    "env",
+)
+CONTROLLER_KEYS = ("policy", "modules", "factors", "description", "env")
 STUDY_KEYS = ("name", "title", "question", "finding", "factors", "fixed", "metrics", "analyses")
 STUDY_KEYS += ("figures", "episodes", "notes")
 QUICK_KEYS = ("episodes", "training_seeds", "training_set", "levels", "studies")
@@ -129,6 +139,9 @@ class Training:
     """Evaluate with the policy's mode (greedy) action; False samples, like training does."""
     threshold: float | None = None
     """Level of ``training_report.threshold_metric`` whose first crossing the report times."""
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Env overrides of this policy's evaluation cells, over the study's (e.g. how many message
+    rounds it uses, which the env's byte count reads)."""
     fingerprint: str = dataclasses.field(default="", compare=False)
     """Hash of the train config file and the overrides, so a cell of a retrained policy is new.
     Taken once, when the training is made: editing the file mid-run must not re-key the cells."""
@@ -161,6 +174,8 @@ class Controller:
     modules: dict[str, str]  # factory keyword -> training name or registered policy name
     factors: dict[str, Any]
     description: str = ""
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Env overrides of this controller's evaluation cells, over the study's."""
 
     def trainings(self, training: Mapping[str, Training]) -> list[Training]:
         """The experiment's trainings among the modules, in module order (each once)."""
@@ -284,6 +299,9 @@ class Experiment:
                         overrides[ALIASES.get(name, name)] = value
                         labels[name] = value
                 policy = "rules" if policy is None else policy
+                owner = self.controllers.get(policy) or self.training.get(policy)
+                if owner is not None and owner.env:
+                    overrides = {**overrides, **owner.env}
                 if policy in self.controllers:
                     out.extend(
                         StudyCell(study.name, cell, labels)
@@ -546,6 +564,7 @@ def parse(
             },
             _bool(t.get("deterministic", True), f"{where}.deterministic"),
             None if t.get("threshold") is None else _number(t["threshold"], f"{where}.threshold"),
+            dict(_require(t.get("env") or {}, f"{where}.env")),
         )
     tr = dict(_require(raw.get("training_report") or {}, "training_report"))
     _check_keys(tr, TRAINING_REPORT_KEYS, "training_report")
@@ -684,6 +703,7 @@ def _controllers(
                 for k, v in _require(c.get("factors") or {}, f"{where}.factors").items()
             },
             str(c.get("description", "")).strip(),
+            dict(_require(c.get("env") or {}, f"{where}.env")),
         )
         trained = ctl.trainings(training)
         for t in trained[1:]:
