@@ -224,3 +224,21 @@ def test_mappo_gcn_learns_the_relay_task_an_mlp_cannot():
     assert early < 0.65 and late > 0.9, (early, late)  # chance is 0.5
     _, mlp_late = _relay_hits("mlp")
     assert mlp_late < 0.62, mlp_late
+
+
+def test_a_gcn_policy_reads_other_swarm_sizes_an_mlp_does_not() -> None:
+    """observation_width_for: a graph-encoder actor trained on N agents acts on an env with
+    another N (same local and message widths); an MLP trained on the full rows is refused."""
+    import stigmax
+    from stigmax.policies.learned import observation_width_for
+
+    small = stigmax.make("urban-v0", num_agents=4)
+    big = stigmax.make("urban-v0", num_agents=6)
+    trained = int(small.observation_space().shape[-1])
+    gcn = FeedForwardActor((5,), encoder="gcn", graph_layout=small.graph_layout)
+    assert observation_width_for(big, trained, "gcn", gcn) is None
+    mlp = FeedForwardActor((5,))
+    with pytest.raises(ValueError, match="expects observations of"):
+        observation_width_for(big, trained, "mlp", mlp)
+    # The local block is still served as a prefix to a policy trained without the graph block.
+    assert observation_width_for(big, small.local_dim, "local", mlp) == small.local_dim

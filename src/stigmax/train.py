@@ -509,7 +509,7 @@ def load_policy(
     setup, ts = load_run(run, step)
     env = setup.env if env is None else env
     want = int(setup.env.observation_space().shape[-1])
-    width = observation_width_for(env, want, f"policy from {run}")
+    width = observation_width_for(env, want, f"policy from {run}", setup.trainer.actor)
     return LearnedPolicy(env, setup.trainer.actor, ts.actor_params, deterministic, width)
 
 

@@ -109,7 +109,8 @@ def _trained_module(env: Any, run_dir: str, owner: str) -> tuple[Any, Any, int |
 
     setup, ts = _load_run(run_dir)
     want = int(setup.env.observation_space().shape[-1])
-    return setup.trainer.actor, ts.actor_params, observation_width_for(env, want, owner)
+    actor = setup.trainer.actor
+    return actor, ts.actor_params, observation_width_for(env, want, owner, actor)
 
 
 def _evaluate_controller(cell: Cell, root: str | Path, env: Any, key: Any, params: Any) -> Any:

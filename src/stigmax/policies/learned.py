@@ -43,17 +43,30 @@ def env_actions(space: Space, actions: Array) -> Array:
     return actions
 
 
-def observation_width_for(env: MultiAgentEnv, trained_width: int, owner: str) -> int | None:
+def observation_width_for(
+    env: MultiAgentEnv, trained_width: int, owner: str, actor: nn.Module | None = None
+) -> int | None:
     """How a policy trained on ``trained_width`` features reads ``env``'s observations.
 
     Returns None when the widths are equal (the whole observation), ``trained_width`` when it is one
-    of ``env.observation_prefixes()`` (the policy reads that prefix).
+    of ``env.observation_prefixes()`` (the policy reads that prefix). A graph-encoder actor
+    (``encoder='gcn'``) reads the whole observation of an env with another swarm size too, when the
+    env's ``graph_layout`` has the same local and message widths: the encoder reads N from the
+    width (:class:`stigmax.nets.GraphEncoder`).
 
     Raises:
         ValueError: naming ``owner`` (the policy), both widths and the prefixes the env allows.
     """
     have = int(env.observation_space().shape[-1])
     if have == trained_width:
+        return None
+    layout = getattr(env, "graph_layout", None)
+    trained_layout = tuple(getattr(actor, "graph_layout", ()) or ())
+    if (
+        getattr(actor, "encoder", None) == "gcn"
+        and layout
+        and trained_layout[:2] == tuple(layout)[:2]
+    ):
         return None
     prefixes = env.observation_prefixes()
     if trained_width in prefixes:
