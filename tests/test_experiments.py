@@ -779,3 +779,38 @@ def test_policy_env_overrides_apply_to_that_policys_cells_only(pick_registered: 
     raw["training"]["a"]["env"] = {"max_steps": -1}
     with pytest.raises(ValueError, match="max_steps"):
         parse(raw)
+
+
+def test_lines_over_named_levels_keep_the_file_order(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Named levels (channel conditions) are placed evenly in the file's order, not sorted, with
+    their names as ticks; a numeric factor is still placed by value."""
+    from stigmax.experiments import figures as F
+
+    plotted: list[Any] = []
+    order = ["ideal", "loss 30%", "latency 100 ms"]
+    frame = pd.DataFrame(
+        {
+            "channel": [lv for lv in order for _ in range(3)],
+            "size": [s for s in (20, 100, 50) for _ in range(3)],
+            "policy": ["a"] * 9,
+            "m": [1.0, 1.1, 0.9, 3.0, 3.1, 2.9, 2.0, 2.1, 1.9],
+        }
+    )
+    real_subplots = F._plt().subplots
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        fig, axes = real_subplots(*args, **kwargs)
+        plotted.append(axes[0][0])
+        return fig, axes
+
+    monkeypatch.setattr(F._plt(), "subplots", spy)
+    F.lines(frame, ["m"], "channel", tmp_path / "c.png", hue="policy")
+    ax = plotted[-1]
+    xs, ys = ax.lines[0].get_data()
+    assert list(xs) == [0, 1, 2] and np.allclose(ys, [1.0, 3.0, 2.0])
+    assert [t.get_text() for t in ax.get_xticklabels()] == order
+    F.lines(frame, ["m"], "size", tmp_path / "s.png")
+    xs, ys = plotted[-1].lines[0].get_data()
+    assert list(xs) == [20, 50, 100] and np.allclose(ys, [1.0, 2.0, 3.0])

@@ -76,6 +76,15 @@ def _levels(frame: Any, factor: str) -> list[str]:
     return list(dict.fromkeys(frame[factor].map(level_label)))
 
 
+def _ticks(ax: Any, labels: Sequence[str]) -> None:
+    """Category labels at 0, 1, …; many long ones overlap at a slant of 20°, so they stand at
+    45°, anchored at their ends."""
+    crowded = len(labels) * max(map(len, labels)) > 60
+    rotation = 45 if crowded else 20 if max(map(len, labels)) > 8 else 0
+    ha = "right" if crowded else "center"
+    ax.set_xticks(np.arange(len(labels)), labels, rotation=rotation, ha=ha)
+
+
 def bars(
     frame: Any, metrics: Sequence[str], x: str, path: Path, hue: str | None = None, title: str = ""
 ) -> Path:
@@ -103,7 +112,7 @@ def bars(
                 capsize=3,
                 label=None if h is None else f"{_pretty(hue)} {h}",
             )
-        ax.set_xticks(np.arange(len(xs)), xs, rotation=20 if max(map(len, xs)) > 8 else 0)
+        _ticks(ax, xs)
         _label(ax, x, metric, hue, grid="y")
     return _finish(fig, path, title)
 
@@ -111,19 +120,32 @@ def bars(
 def lines(
     frame: Any, metrics: Sequence[str], x: str, path: Path, hue: str | None = None, title: str = ""
 ) -> Path:
-    """Mean ± 95% CI of each metric against a numeric factor ``x``, one line per ``hue`` level."""
+    """Mean ± 95% CI of each metric against a factor ``x``, one line per ``hue`` level.
+
+    A numeric ``x`` is placed by value; named levels (e.g. channel conditions) evenly, in the
+    experiment file's order."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.4 * len(metrics), 3.6), squeeze=False)
     hues = _levels(frame, hue) if hue else [None]
+    numeric = np.issubdtype(np.asarray(frame[x]).dtype, np.number)
+    order = None if numeric else _levels(frame, x)
     for ax, metric in zip(axes[0], metrics, strict=True):
         for h in hues:
             part = frame if h is None else frame[frame[hue].map(level_label) == h]
-            xs = sorted(part[x].unique())
-            stats = [_mean_ci(part[part[x] == v][metric].to_numpy(np.float64)) for v in xs]
+            if order is None:
+                xs = sorted(part[x].unique())
+                where = xs
+            else:
+                xs = [v for v in order if (part[x].map(level_label) == v).any()]
+                where = [order.index(v) for v in xs]
+            labels = part[x] if order is None else part[x].map(level_label)
+            stats = [_mean_ci(part[labels == v][metric].to_numpy(np.float64)) for v in xs]
             mean = np.array([s[0] for s in stats])
             half = np.array([s[1] for s in stats])
-            ax.plot(xs, mean, marker="o", label=None if h is None else f"{_pretty(hue)} {h}")
-            ax.fill_between(xs, mean - half, mean + half, alpha=0.2)
+            ax.plot(where, mean, marker="o", label=None if h is None else f"{_pretty(hue)} {h}")
+            ax.fill_between(where, mean - half, mean + half, alpha=0.2)
+        if order is not None:
+            _ticks(ax, order)
         _label(ax, x, metric, hue, grid="both")
     return _finish(fig, path, title)
 
