@@ -213,36 +213,17 @@ def _offpolicy_config(algorithm: str) -> dict[str, Any]:
     }
 
 
-def _mappo_config() -> dict[str, Any]:
-    algo = {
-        "num_envs": 2,
-        "rollout_len": 6,
-        "chunk_len": 3,
-        "epochs": 1,
-        "hidden": 16,
-        "layer_norm": True,
-        "total_env_steps": 2 * 6 * 3,
-    }
-    return {
-        "env": "reachtest-v0",
-        "env_config": {"num_agents": 3, "max_steps": 6},
-        "algo": algo,
-        "run": RUN,
-    }
-
-
 @pytest.fixture(scope="module")
 def runs(reach_registered: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     from stigmax.train import train
 
+    # One DDPG run: a trained Gaussian MAPPO run is exported end to end by
+    # tests/test_train.py::test_continuous_run_trains_loads_greedily_and_exports.
     root = tmp_path_factory.mktemp("export_continuous")
-    return {
-        "ddpg": train(_offpolicy_config("ddpg"), out=root / "ddpg"),
-        "mappo": train(_mappo_config(), out=root / "mappo"),
-    }
+    return {"ddpg": train(_offpolicy_config("ddpg"), out=root / "ddpg")}
 
 
-@pytest.mark.parametrize("algo", ["ddpg", "mappo"])
+@pytest.mark.parametrize("algo", ["ddpg"])
 def test_run_exports_float_and_int8(runs: dict[str, Path], tmp_path: Path, algo: str) -> None:
     import stigmax
     from stigmax.train import load_run
@@ -306,7 +287,7 @@ def test_int8_refused_by_a_tight_bound_writes_nothing(
         X.export_onnx(runs["ddpg"], path, int8=True, check_steps=4, max_action_error=0.0)
     assert path.read_bytes() == b"previous model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.onnx"]
-    argv = [str(runs["mappo"]), "--onnx", str(path), "--int8", "--check-steps", "3"]
+    argv = [str(runs["ddpg"]), "--onnx", str(path), "--int8", "--check-steps", "3"]
     assert X.main_export([*argv, "--max-action-error", "0"]) == 1
     assert "int8 model refused" in capsys.readouterr().err
-    assert X.main_export(argv) == 0 and "gaussian Box 2" in capsys.readouterr().out
+    assert X.main_export(argv) == 0 and "tanh Box 2" in capsys.readouterr().out

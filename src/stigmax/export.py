@@ -1073,6 +1073,21 @@ def _rows_q(
     return [_run(sess, obs[i : i + 1], h[i : i + 1], out) for i in range(obs.shape[0])]
 
 
+def _check_rollout_start(setup: Any, seed: int) -> tuple[Any, Any, Any, Any, Any, Any]:
+    """The int8 check rollout's start: ``(env, env_params, jitted step, key, obs, state)`` of the
+    run's env under its last curriculum stage, reset from ``seed``."""
+    import jax
+    import jax.numpy as jnp
+
+    env = setup.env
+    trainer = setup.trainer
+    last = jnp.asarray(trainer.tables.num_stages - 1, jnp.int32)
+    env_params = jax.tree_util.tree_map(np.asarray, trainer.stage_params(last))
+    key, k0 = jax.random.split(jax.random.PRNGKey(seed))
+    obs, state = jax.jit(env.reset)(k0, env_params)
+    return env, env_params, jax.jit(env.step), key, obs, state
+
+
 def _compare_rollout(
     setup: Any, sess_f: Any, sess_q: Any, spec: ActorSpec, steps: int, seed: int
 ) -> dict[str, float]:
@@ -1082,15 +1097,7 @@ def _compare_rollout(
     import jax
     import jax.numpy as jnp
 
-    env = setup.env
-    trainer = setup.trainer
-    last = jnp.asarray(trainer.tables.num_stages - 1, jnp.int32)
-    env_params = jax.tree_util.tree_map(np.asarray, trainer.stage_params(last))
-    reset = jax.jit(env.reset)
-    step = jax.jit(env.step)
-    key = jax.random.PRNGKey(seed)
-    key, k0 = jax.random.split(key)
-    obs, state = reset(k0, env_params)
+    env, env_params, step, key, obs, state = _check_rollout_start(setup, seed)
     n = env.num_agents
     h_f = np.zeros((n, spec.state_size), np.float32)
     h_q = h_f.copy()
@@ -1138,15 +1145,7 @@ def _compare_rollout_box(
     import jax
     import jax.numpy as jnp
 
-    env = setup.env
-    trainer = setup.trainer
-    last = jnp.asarray(trainer.tables.num_stages - 1, jnp.int32)
-    env_params = jax.tree_util.tree_map(np.asarray, trainer.stage_params(last))
-    reset = jax.jit(env.reset)
-    step = jax.jit(env.step)
-    key = jax.random.PRNGKey(seed)
-    key, k0 = jax.random.split(key)
-    obs, state = reset(k0, env_params)
+    env, env_params, step, key, obs, state = _check_rollout_start(setup, seed)
     n = env.num_agents
     d = spec.action_dim
     h_f = np.zeros((n, spec.state_size), np.float32)

@@ -141,19 +141,25 @@ DEFAULT_CNN_CHANNELS = (16, 32, 32)
 """Default output channels of the three convolution stages of :class:`ConvEncoder`."""
 
 
+def _three_sizes(values: Sequence[int], owner: str, field: str, form: str, why: str) -> tuple:
+    """``values`` as a tuple of three positive ints, or a ValueError naming ``owner``, ``field``,
+    the expected ``form`` and ``why`` (where the sizes come from, what needs them)."""
+    sizes = tuple(int(s) for s in values)
+    if len(sizes) != 3 or any(s < 1 for s in sizes):
+        raise ValueError(
+            f"{owner}: '{field}' = {tuple(values)!r} must be {form}, three positive sizes {why}"
+        )
+    return sizes
+
+
 def _check_chw(obs_shape: Sequence[int], owner: str) -> tuple[int, int, int]:
     """``obs_shape`` as a validated ``(C, H, W)`` tuple of positive ints.
 
     Raises:
         ValueError: naming ``owner`` and ``obs_shape`` when it is not three positive sizes.
     """
-    shape = tuple(int(s) for s in obs_shape)
-    if len(shape) != 3 or any(s < 1 for s in shape):
-        raise ValueError(
-            f"{owner}: 'obs_shape' = {tuple(obs_shape)!r} must be (C, H, W), three positive sizes "
-            f"(the env's obs_shape_chw or state_shape_chw), as encoder 'cnn' needs"
-        )
-    return shape  # type: ignore[return-value]
+    why = "(the env's obs_shape_chw or state_shape_chw), as encoder 'cnn' needs"
+    return _three_sizes(obs_shape, owner, "obs_shape", "(C, H, W)", why)  # type: ignore[return-value]
 
 
 # Why not nn.Conv and nn.max_pool: inside a ``lax.scan`` or ``while`` loop (PPO's epoch and update
@@ -308,13 +314,13 @@ def _check_graph_layout(graph_layout: Sequence[int], owner: str) -> tuple[int, i
     Raises:
         ValueError: naming ``owner`` and ``graph_layout`` when it is not three positive sizes.
     """
-    layout = tuple(int(s) for s in graph_layout)
-    if len(layout) != 3 or any(s < 1 for s in layout):
-        raise ValueError(
-            f"{owner}: 'graph_layout' = {tuple(graph_layout)!r} must be (local_dim, msg_dim, "
-            f"num_agents), three positive sizes (the env's graph_layout), as encoder 'gcn' needs"
-        )
-    return layout  # type: ignore[return-value]
+    return _three_sizes(  # type: ignore[return-value]
+        graph_layout,
+        owner,
+        "graph_layout",
+        "(local_dim, msg_dim, num_agents)",
+        "(the env's graph_layout), as encoder 'gcn' needs",
+    )
 
 
 class GraphEncoder(nn.Module):
