@@ -159,8 +159,27 @@ def test_parallel_api(case: str) -> None:
     assert not bad, bad
 
 
+def _equal_with_nan(a: Any, b: Any, exact: bool = False) -> bool:
+    """gymnasium's ``data_equivalence``, but NaN equals NaN: a metric that is NaN until its event
+    happens (``MultiAgentEnv.nan_metrics``, e.g. boxes-v0's ``time_item_kk``) is NaN in both of two
+    identically seeded envs, and ``np.allclose`` without ``equal_nan`` calls them different."""
+    from gymnasium.utils.env_checker import data_equivalence
+
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_equal_with_nan(a[k], b[k], exact) for k in a)
+    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype.kind == "f":
+        same = a.shape == b.shape and a.dtype == b.dtype
+        return same and bool(np.allclose(a, b, rtol=1e-5, atol=1e-5, equal_nan=True))
+    return data_equivalence(a, b, exact)
+
+
 @pytest.mark.parametrize("case", CASES)
-def test_parallel_seed(case: str) -> None:
+def test_parallel_seed(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib
+
+    # The module, not the function of the same name that pettingzoo.test re-exports.
+    seed_module = importlib.import_module("pettingzoo.test.seed_test")
+    monkeypatch.setattr(seed_module, "data_equivalence", _equal_with_nan)
     env = _env(case)
     parallel_seed_test(lambda: PettingZooParallelEnv(env), num_cycles=10)
 
