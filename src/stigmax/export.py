@@ -1304,16 +1304,38 @@ def export_onnx(
             + "; ".join(problems)
             + ". Export the float32 model instead (drop --int8)."
         )
-    q_meta.update(
-        quantization="dynamic int8 (onnxruntime), float32: " + ", ".join(float_nodes(spec)),
+    return _write_int8(
+        report,
+        q_model,
+        q_meta,
+        spec,
+        check_steps,
         int8_action_disagreement=f"{stats['disagreement']:.6f}",
         int8_max_logit_error=f"{stats['logit_error']:.6f}",
+    )
+
+
+def _write_int8(
+    report: ExportReport,
+    q_model: Any,
+    q_meta: dict[str, str],
+    spec: ActorSpec,
+    check_steps: int,
+    **checked: str,
+) -> ExportReport:
+    """Writes an accepted int8 model atomically to ``report.path``, with the quantization and the
+    check's measured errors (``checked``) in its metadata."""
+    import onnx
+
+    q_meta.update(
+        quantization="dynamic int8 (onnxruntime), float32: " + ", ".join(float_nodes(spec)),
+        **checked,
         int8_check_steps=str(check_steps),
     )
     onnx.helper.set_model_props(q_model, q_meta)
     q_bytes = q_model.SerializeToString()
     report.int8_bytes = len(q_bytes)
-    atomic_write_bytes(path, q_bytes)
+    atomic_write_bytes(report.path, q_bytes)
     return report
 
 
@@ -1330,7 +1352,6 @@ def _accept_box_int8(
 ) -> ExportReport:
     """The int8 check of a continuous actor (:func:`_compare_rollout_box`); writes the model to
     ``report.path`` if it passes, else raises :class:`ExportError`."""
-    import onnx
 
     spec = report.spec
     stats = _compare_rollout_box(setup, sess_f, sess_q, spec, check_steps, seed)
@@ -1349,17 +1370,15 @@ def _accept_box_int8(
             f"{report.agent_steps} agent-steps (allowed {100 * max_action_error:.2f}%). "
             "Export the float32 model instead (drop --int8)."
         )
-    q_meta.update(
-        quantization="dynamic int8 (onnxruntime), float32: " + ", ".join(float_nodes(spec)),
+    return _write_int8(
+        report,
+        q_model,
+        q_meta,
+        spec,
+        check_steps,
         int8_max_action_error=f"{stats['action_error']:.6f}",
         int8_relative_action_error=f"{stats['relative_action_error']:.6f}",
-        int8_check_steps=str(check_steps),
     )
-    onnx.helper.set_model_props(q_model, q_meta)
-    q_bytes = q_model.SerializeToString()
-    report.int8_bytes = len(q_bytes)
-    atomic_write_bytes(report.path, q_bytes)
-    return report
 
 
 def _sim_params_meta(env: Any) -> dict[str, str]:
