@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stigmax.bench import machine_info
 from stigmax.cli import atomic_write_text, evaluate_policies
+from stigmax.evaluation.bench import machine_info
 from stigmax.experiments.stats import welch_t
 from stigmax.jaxcache import enable_compilation_cache
 

@@ -27,10 +27,10 @@ import jax
 import jax.numpy as jnp
 
 import stigmax
-from stigmax.bench import machine_info
+from stigmax.evaluation.bench import machine_info
 from stigmax.fileio import atomic_write_text
 from stigmax.nets.core import ConvEncoder
-from stigmax.scenarios import search_track as S
+from stigmax.scenarios.search_track import env as S
 
 
 def best_ms(fn: Callable[..., Any], *args: Any, repeats: int = 3) -> float:

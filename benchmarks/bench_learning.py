@@ -25,14 +25,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from stigmax.bench import machine_info
 from stigmax.cli import atomic_write_text, parse_overrides, summarize
-from stigmax.evaluation import evaluate_entries
+from stigmax.evaluation.bench import machine_info
+from stigmax.evaluation.compare import evaluate_entries
 from stigmax.experiments.stats import welch_t
 from stigmax.jaxcache import enable_compilation_cache
 from stigmax.policies import make_policy
 from stigmax.policies.learned import LearnedPolicy
-from stigmax.train import build, load_config
+from stigmax.training import build, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

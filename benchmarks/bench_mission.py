@@ -1096,7 +1096,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ok, why = verdict(r)
     print_report(args, r, ok, why)
 
-    from stigmax.bench import machine_info
+    from stigmax.evaluation.bench import machine_info
     from stigmax.fileio import atomic_write_text
 
     config = {

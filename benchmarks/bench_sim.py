@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from stigmax import bench
+from stigmax.evaluation import bench
 
 
 def main() -> None:

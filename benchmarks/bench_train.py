@@ -37,7 +37,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 CHILD = """
 import json, resource, sys, time
 import jax
-from stigmax.train import build, load_config
+from stigmax.training import build, load_config
 overrides, chunks = json.loads(sys.argv[1]), int(sys.argv[2])
 setup = build(load_config({preset!r}, overrides))
 tr = setup.trainer
@@ -69,8 +69,8 @@ def main() -> None:
     parser.add_argument("--only-preset", action="store_true")
     parser.add_argument("--out", default=str(ROOT / "benchmarks/results/train.json"))
     args = parser.parse_args()
-    from stigmax.bench import machine_info
     from stigmax.cli import atomic_write_text
+    from stigmax.evaluation.bench import machine_info
 
     variants = dict(list(VARIANTS.items())[:1]) if args.only_preset else VARIANTS
     results = {}

@@ -112,7 +112,7 @@ def prepare_policies(names: Sequence[str], tmp: Path) -> list[PolicySpec]:
     """Resolves ``--policy`` values; a run directory is exported to ONNX in ``tmp`` first, as a
     deployment would (the robots must run the exported model, not the flax one)."""
     from stigmax.export import export_onnx
-    from stigmax.train import is_run_dir
+    from stigmax.training import is_run_dir
 
     out: list[PolicySpec] = []
     for i, name in enumerate(names):
@@ -188,7 +188,7 @@ def make_sim_rollout(env: Any, policy: Any, steps: int) -> Callable[[int], dict[
 
 def layout_matches(ep: dict[str, Any], layout: Any, scale: float) -> bool:
     """Whether the simulator episode started from ``layout`` (items on the ground, obstacles)."""
-    from stigmax.scenarios.foraging import ON_GROUND
+    from stigmax.scenarios.foraging.env import ON_GROUND
 
     status = np.asarray(ep["item_status"])
     items = np.asarray(ep["items"], np.float64)[status == ON_GROUND] * scale
@@ -711,7 +711,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     seeds = check_args(parser, args)
     load_start = os.getloadavg()
     import stigmax
-    from stigmax.bench import machine_info
+    from stigmax.evaluation.bench import machine_info
     from stigmax.fileio import atomic_write_text
 
     warnings: list[str] = []

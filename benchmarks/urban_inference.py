@@ -43,7 +43,7 @@ def _graph_times(run: Path, sizes: list[int], tmp: Path) -> dict[str, dict[str, 
         session,
         time_per_robot,
     )
-    from stigmax.train import load_run
+    from stigmax.training import load_run
 
     setup, ts = load_run(run)
     env = setup.env

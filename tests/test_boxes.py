@@ -12,7 +12,7 @@ import pytest
 import stigmax
 from stigmax.core.arena import Obstacles
 from stigmax.core.sensors import raycast_circles, raycast_discs
-from stigmax.scenarios.boxes import DELIVERED, FREE, HELD, LIGHT_ANGLES, OBS, BoxesEnv
+from stigmax.scenarios.boxes.env import DELIVERED, FREE, HELD, LIGHT_ANGLES, OBS, BoxesEnv
 
 pytestmark = pytest.mark.xdist_group("boxes")
 

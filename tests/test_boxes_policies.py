@@ -17,10 +17,10 @@ import pytest
 
 import stigmax
 from fast_jit import fast_jit
+from stigmax.evaluation.rollout import make_evaluate
 from stigmax.policies import Policy, list_policies, make_policy
-from stigmax.policies import boxes as B
-from stigmax.rollout import make_evaluate
-from stigmax.scenarios.boxes import NUM_OBS, OBS
+from stigmax.scenarios.boxes.env import NUM_OBS, OBS
+from stigmax.scenarios.boxes import baselines as B
 
 N = 8
 ENV = stigmax.make(

@@ -14,7 +14,7 @@ import pytest
 from absl import logging as absl_logging
 from flax import struct
 
-from stigmax.checkpoint import Checkpointer
+from stigmax.training.checkpoint import Checkpointer
 
 
 @struct.dataclass

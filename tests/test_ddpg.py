@@ -197,7 +197,7 @@ def test_ddpg_learns_the_reach_task(trained):
     """300 updates (2,400 environment steps, 2,200 gradient steps): the deterministic policy, rebuilt
     from the config and its parameters and run by the evaluation code, is near the optimum; the
     untrained actor is near random."""
-    from stigmax.rollout import evaluate
+    from stigmax.evaluation.rollout import evaluate
 
     oracle, random_return = _oracle_and_random_returns()
     assert oracle > -5.0 and random_return < -40.0
@@ -254,8 +254,8 @@ def _ddpg_config(noise="ou"):
 
 def test_ddpg_runs_through_the_runner_and_loads_as_a_policy(reach_registered, tmp_path):
     import stigmax
-    from stigmax.runlog import MetricsLog
-    from stigmax.train import build, load_run, train
+    from stigmax.training import build, load_run, train
+    from stigmax.training.runlog import MetricsLog
 
     run = train(_ddpg_config(), out=tmp_path / "run")
     setup, ts = load_run(run)
@@ -284,7 +284,7 @@ def test_ddpg_runs_through_the_runner_and_loads_as_a_policy(reach_registered, tm
 def test_config_defaults_errors_and_the_preset():
     from pathlib import Path
 
-    from stigmax.train import build, load_config
+    from stigmax.training import build, load_config
 
     cfg = make_config()
     assert (cfg.actor_lr, cfg.critic_lr, cfg.tau, cfg.gamma) == (1e-3, 1e-3, 0.005, 0.99)

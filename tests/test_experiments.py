@@ -13,11 +13,11 @@ import pandas as pd
 import pytest
 import yaml
 
+from stigmax.core.policy import Policy
 from stigmax.experiments import load, parse, run_experiment
 from stigmax.experiments import run as run_mod
 from stigmax.experiments.analysis import run_analysis, verdict
 from stigmax.experiments.spec import apply_quick, level_label
-from stigmax.policies.base import Policy
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ENV = {"num_agents": 4, "max_steps": 20, "grid_size": 16, "items_per_source": 4}
@@ -396,7 +396,7 @@ def test_a_stored_run_matches_with_new_default_fields_and_not_with_other_setting
     """A run written before a config field existed is still the run the experiment asks for; a run
     with another setting is not (``ensure_trained`` refuses it instead of reusing it)."""
     from stigmax.experiments.spec import Training
-    from stigmax.train import build, load_config
+    from stigmax.training import build, load_config
 
     training = Training("mappo", str(ROOT / "configs/train/foraging.yaml"), {}, (0,), {})
     resolved = build(load_config(training.config, training.overrides(0))).config
@@ -419,7 +419,7 @@ def test_training_eval_mode_and_threshold_parse_and_reach_the_cells(tmp_path: Pa
     keep the ids they had before the field existed), bad values are named, and the report times
     each seed's first crossing of the training's ``threshold``."""
     from stigmax.experiments.report import first_crossing, threshold_rows, write_report
-    from stigmax.runlog import MetricsLog
+    from stigmax.training.runlog import MetricsLog
 
     config = str(ROOT / "configs/train/foraging.yaml")
     raw = tiny_raw(training={"t": {"config": config, "seeds": [0, 1], "threshold": 2.0}})

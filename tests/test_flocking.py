@@ -20,7 +20,7 @@ import stigmax
 from fast_jit import FAST
 from stigmax.core import arena
 from stigmax.render.frames import render_frame
-from stigmax.scenarios import flocking as F
+from stigmax.scenarios.flocking import env as F
 
 N = 6
 SIZE = 60.0

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import stigmax
-from stigmax.policies import flocking as FM
-from stigmax.policies.base import make_policy
+from stigmax.core.policy import make_policy
+from stigmax.scenarios.flocking import baselines as FM
 
 K = 6
 MODELS = ("boids", "vicsek", "couzin", "olfati_saber")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import stigmax
+from stigmax.evaluation.rollout import make_evaluate
 from stigmax.policies import make_policy
-from stigmax.rollout import make_evaluate
-from stigmax.scenarios import foraging as F
+from stigmax.scenarios.foraging import env as F
 
 N = 4
 ENV = stigmax.make(

@@ -148,27 +148,30 @@ def test_list_envs():
     assert registry.spec("foraging-v0").description
 
 
-def test_every_scenario_module_registers_an_id():
-    """A scenario file that ``list_envs``/``make`` never import, or that registers nothing, fails."""
-    modules = sorted(
-        f"stigmax.scenarios.{p.stem}" for p in SCENARIO_DIR.glob("*.py") if p.stem != "__init__"
+def test_every_scenario_package_registers_an_id():
+    """A scenario folder the registry does not discover, or that registers nothing, fails."""
+    packages = sorted(
+        f"stigmax.scenarios.{p.name}"
+        for p in SCENARIO_DIR.iterdir()
+        if p.is_dir() and (p / "__init__.py").is_file()
     )
-    assert "stigmax.scenarios.foraging" in modules
+    assert "stigmax.scenarios.foraging" in packages
     ids = stigmax.list_envs()
-    for module in modules:
-        assert module in registry._SCENARIO_MODULES, f"{module} is not loaded by the registry"
-        importlib.import_module(module)
+    for package in packages:
+        importlib.import_module(package)
         owned = [
-            i for i in ids if getattr(registry.spec(i).entry_point, "__module__", None) == module
+            i
+            for i in ids
+            if getattr(registry.spec(i).entry_point, "__module__", "").startswith(package + ".")
         ]
-        assert owned, f"{module} registers no env id"
-    # And nothing the package registers comes from a module the registry does not load. (Test
+        assert owned, f"{package} registers no env id"
+    # And nothing the package registers comes from outside a discovered scenario folder. (Test
     # modules register toy envs, e.g. cuetest-v0 from tests/toy_envs.py, in whichever worker ran
     # them first: those are not the package's.)
     for env_id in ids:
         module = registry.spec(env_id).entry_point.__module__
         if module.startswith("stigmax."):
-            assert module in registry._SCENARIO_MODULES, env_id
+            assert module.rsplit(".", 1)[0] in packages, env_id
 
 
 def test_register_validates_ids(monkeypatch):

@@ -94,7 +94,7 @@ class TinyEnv(MultiAgentEnv):
         return Box(low=0.5, high=1.0, shape=(1,))
 
     def render_scene(self, state: TinyState, params: Any = None) -> Any:
-        from stigmax.render.scene import Scene
+        from stigmax.core.scene import Scene
 
         pos = np.asarray(state.pos)
         xy = np.stack([pos + 1.0, np.full_like(pos, 0.5)], axis=-1)

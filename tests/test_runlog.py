@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stigmax.runlog import (
+from stigmax.training.runlog import (
     METRICS_FILE,
     TB_DIR,
     MetricsLog,

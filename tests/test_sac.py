@@ -366,7 +366,7 @@ def test_sac_learns_the_reach_task(trained):
     """300 updates (2,400 environment steps, 2,200 gradient steps): the greedy policy, run through
     the Policy interface by the evaluation code, gets close to the optimum, far from random.
     A Q target without the reward, or an actor without the critic's gradient, stays near random."""
-    from stigmax.rollout import evaluate
+    from stigmax.evaluation.rollout import evaluate
 
     oracle, random_return = _oracle_and_random_returns()
     assert oracle > -5.0 and random_return < -40.0
@@ -391,7 +391,7 @@ def test_sac_learns_the_reach_task(trained):
 def test_resume_from_a_checkpoint_continues_exactly(trained, tmp_path):
     """N = 50 updates in one scan from state k equal K = 25 updates, a checkpoint save and restore,
     then N - K = 25 more."""
-    from stigmax.checkpoint import Checkpointer
+    from stigmax.training.checkpoint import Checkpointer
 
     k = 3
     with Checkpointer(tmp_path / "ckpt") as ckpt:
@@ -447,7 +447,7 @@ def test_config_errors_name_the_field_and_what_is_allowed(tmp_path):
         SAC(ReachEnv(), make_config({"buffer_size": 10, "batch_size": 4}))
     # A local critic's state has no global-state leaves (orbax cannot save zero-size arrays), so it
     # checkpoints; built from its shapes, without compiling init.
-    from stigmax.checkpoint import Checkpointer
+    from stigmax.training.checkpoint import Checkpointer
 
     local = SAC(ReachEnv(), make_config({"num_envs": 2, "buffer_size": 64, "batch_size": 8}))
     shapes = jax.eval_shape(local.init, jax.random.PRNGKey(0))

@@ -21,7 +21,7 @@ from fast_jit import FAST
 from stigmax.core import comms
 from stigmax.policies.learned import observation_width_for
 from stigmax.render.frames import render_frame
-from stigmax.scenarios import search_track as S
+from stigmax.scenarios.search_track import env as S
 
 N, G, T = 3, 10, 2
 BASE = (G // 2, G // 2)

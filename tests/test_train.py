@@ -19,9 +19,9 @@ import yaml
 from stigmax.algos import curriculum as cur
 from stigmax.algos.mappo import MAPPO, make_config, make_train
 from stigmax.algos.ppo_core import chunk_sequences, chunk_start_carries
+from stigmax.core.policy import Policy
 from stigmax.core.registry import _REGISTRY, register
 from stigmax.core.spaces import Box
-from stigmax.policies.base import Policy
 from toy_envs import CueEnv, ReachEnv
 
 TINY = dict(
@@ -210,7 +210,7 @@ def test_curriculum_config_errors_name_the_stage_and_key():
 
 
 def test_foraging_curriculum_preset_has_17_stages_in_3_phases():
-    from stigmax.train import build, load_config
+    from stigmax.training import build, load_config
 
     setup = build(load_config(Path(__file__).parents[1] / "configs/train/foraging_curriculum.yaml"))
     names = [n for p in setup.phases for n in p.trainer.tables.stage_names]
@@ -241,7 +241,7 @@ def test_split_phases_groups_stages_by_static_settings():
 
 # ------------------------------------------------------------------------------------------ config
 def test_config_errors_are_clear():
-    from stigmax.train import apply_overrides, build, default_config
+    from stigmax.training import apply_overrides, build, default_config
 
     base = default_config()
     with pytest.raises(ValueError, match=r"unknown key 'algos'.*Did you mean 'algo'"):
@@ -296,8 +296,8 @@ def _two_phase_config():
 
 
 def test_resume_continues_exactly_across_a_phase_switch(cue_registered, tmp_path):
-    from stigmax.runlog import MetricsLog
-    from stigmax.train import load_run, train
+    from stigmax.training import load_run, train
+    from stigmax.training.runlog import MetricsLog
 
     straight = train(_two_phase_config(), out=tmp_path / "straight")
     half = train(_two_phase_config(), out=tmp_path / "half", max_updates=2)
@@ -324,8 +324,8 @@ def test_resume_continues_exactly_across_a_phase_switch(cue_registered, tmp_path
 
 
 def test_nan_guard_stops_before_writing_a_checkpoint(cue_registered, tmp_path):
-    from stigmax.runlog import NonFiniteError
-    from stigmax.train import train
+    from stigmax.training import train
+    from stigmax.training.runlog import NonFiniteError
 
     config = _runner_config()
     config["env_config"]["nan_reward"] = True
@@ -336,9 +336,9 @@ def test_nan_guard_stops_before_writing_a_checkpoint(cue_registered, tmp_path):
 
 def test_load_policy_acts_like_a_scripted_policy(cue_registered, tmp_path):
     import stigmax
+    from stigmax.evaluation.rollout import evaluate
     from stigmax.policies import make_policy
-    from stigmax.rollout import evaluate
-    from stigmax.train import train
+    from stigmax.training import train
 
     run = train(_runner_config(), out=tmp_path / "run", max_updates=2)
     policy = stigmax.load_policy(run)
@@ -412,7 +412,7 @@ def test_sharded_training_on_two_cpu_devices_matches_one_device():
 
 
 def test_train_config_presets_validate():
-    from stigmax.train import build, load_config
+    from stigmax.training import build, load_config
 
     root = Path(__file__).parents[1] / "configs" / "train"
     presets = sorted(root.glob("*.yaml"))
@@ -531,9 +531,9 @@ def test_mappo_learns_continuous_reaching():
     Fails if the Gaussian's log-prob ignored the action (no gradient for the mean: the return stays
     near the random one) or the advantage sign were flipped (agents learn to run away).
     """
-    from stigmax.policies.base import RandomPolicy
+    from stigmax.core.policy import RandomPolicy
+    from stigmax.evaluation.rollout import evaluate
     from stigmax.policies.learned import LearnedPolicy
-    from stigmax.rollout import evaluate
 
     env = _StationaryReachEnv(num_agents=4, max_steps=16)
     train = make_train(REACH_LEARN, env)
@@ -574,9 +574,9 @@ def reach_registered():
 def test_continuous_run_trains_loads_greedily_and_exports(reach_registered, tmp_path):
     import stigmax
     from stigmax import export as X
-    from stigmax.rollout import evaluate
-    from stigmax.runlog import MetricsLog
-    from stigmax.train import load_run, train
+    from stigmax.evaluation.rollout import evaluate
+    from stigmax.training import load_run, train
+    from stigmax.training.runlog import MetricsLog
 
     config = _runner_config()
     config["env"] = reach_registered
@@ -652,8 +652,8 @@ def test_sac_runs_through_the_runner_resumes_exactly_and_keeps_its_buffer(
 ):
     import stigmax
     from stigmax.algos.sac import SAC
-    from stigmax.runlog import MetricsLog
-    from stigmax.train import build, load_run, train
+    from stigmax.training import build, load_run, train
+    from stigmax.training.runlog import MetricsLog
 
     straight = train(_sac_config(), out=tmp_path / "straight")
     half = train(_sac_config(), out=tmp_path / "half", max_updates=3)

@@ -15,7 +15,7 @@ from fast_jit import fast_jit
 from stigmax.core import navigation
 from stigmax.core.navigation import cell_index
 from stigmax.core.spaces import Box, Discrete
-from stigmax.scenarios.urban import (
+from stigmax.scenarios.urban.env import (
     NUM_MSG,
     UrbanEnv,
     coarse_command,

@@ -14,8 +14,8 @@ import pytest
 
 import stigmax
 from stigmax.policies import Policy, make_policy
-from stigmax.policies.urban import BDIAgent, PriorityPlanner, UrbanHierarchical
-from stigmax.scenarios.urban import NUM_MSG, coarse_command, local_features, option_block
+from stigmax.scenarios.urban.baselines import BDIAgent, PriorityPlanner, UrbanHierarchical
+from stigmax.scenarios.urban.env import NUM_MSG, coarse_command, local_features, option_block
 
 pytestmark = pytest.mark.xdist_group("urban")
 
@@ -200,7 +200,7 @@ def test_urban_policies_refuse_other_envs_and_modes() -> None:
 def test_scripted_controllers_reach_waypoints_random_does_not() -> None:
     """End to end in a small block: the planner reaches most waypoints, random almost none."""
     from fast_jit import fast_jit
-    from stigmax.rollout import make_evaluate
+    from stigmax.evaluation.rollout import make_evaluate
 
     env = stigmax.make("urban-v0", num_agents=N, waypoints_per_robot=M, max_steps=240)
     reached = {}

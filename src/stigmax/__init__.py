@@ -14,8 +14,8 @@ if TYPE_CHECKING:
 
 
 def load_policy(run: Any, *args: Any, **kwargs: Any) -> Any:
-    """A trained policy from a run directory; see :func:`stigmax.train.load_policy`."""
-    from stigmax.train import load_policy as _load
+    """A trained policy from a run directory; see :func:`stigmax.training.load_policy`."""
+    from stigmax.training import load_policy as _load
 
     return _load(run, *args, **kwargs)
 

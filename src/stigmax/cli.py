@@ -14,9 +14,9 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
+from stigmax.evaluation.summary import summarize
 from stigmax.fileio import atomic_write_text
 
 
@@ -29,18 +29,6 @@ def parse_overrides(pairs: list[str] | None) -> dict[str, Any]:
         key, value = pair.split("=", 1)
         out[key.strip()] = yaml.safe_load(value)
     return out
-
-
-def summarize(values: np.ndarray) -> dict[str, float]:
-    """Mean, standard deviation and a t-based 95% confidence interval of one metric."""
-    from scipy import stats
-
-    values = np.asarray(values, np.float64)
-    n = values.size
-    mean = float(values.mean()) if n else float("nan")
-    std = float(values.std(ddof=1)) if n > 1 else 0.0
-    half = float(stats.t.ppf(0.975, n - 1) * std / np.sqrt(n)) if n > 1 else float("nan")
-    return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
 
 
 def record_video(
@@ -60,9 +48,9 @@ def record_video(
         raise ValueError(f"--video-every must be >= 1, got {every}")
     import jax
 
+    from stigmax.evaluation.rollout import rollout_states
     from stigmax.render.frames import render_frame
     from stigmax.render.video import write_video
-    from stigmax.rollout import rollout_states
 
     states = rollout_states(env, policy, jax.random.key(seed), steps, params)
     frames = (render_frame(env.render_scene(s, params)) for s in states[::every])
@@ -83,8 +71,7 @@ def make_cli_policy(
     ``modules`` (``--module ARG=VALUE``) are keyword arguments of a composite policy such as
     ``boxes_fsm``: each value a registered module name or a trained run directory.
     """
-    from stigmax.policies import make_policy
-    from stigmax.train import is_run_dir
+    from stigmax.training import is_run_dir, make_policy
 
     kwargs: dict[str, Any] = {"deterministic": False} if sample and is_run_dir(name) else {}
     for item in modules or []:
@@ -109,9 +96,10 @@ def evaluate_policies(
     import jax
 
     import stigmax
-    from stigmax.rollout import evaluate
+    from stigmax.evaluation.rollout import evaluate
 
     env = stigmax.make(env_id, **overrides)
+    lead = env.default_metric  # the metric the printed summary line shows
     conditions = conditions or {"": {}}
     results: dict[str, dict[str, Any]] = {}
     for name in policies:
@@ -128,11 +116,9 @@ def evaluate_policies(
                 "episodes": {k: v.tolist() for k, v in metrics.items()},
                 "summary": {k: summarize(v) for k, v in metrics.items()},
             }
-            s = results[label]["summary"][
-                "food_delivered" if "food_delivered" in metrics else "return"
-            ]
+            s = results[label]["summary"][lead]
             print(
-                f"  {label:<24} mean {s['mean']:8.2f}  95% CI [{s['ci95_low']:.2f}, {s['ci95_high']:.2f}]"
+                f"  {label:<24} {lead} mean {s['mean']:8.2f}  95% CI [{s['ci95_low']:.2f}, {s['ci95_high']:.2f}]"
             )
     return results
 
@@ -210,7 +196,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from stigmax.train import train
+    from stigmax.training import train
 
     overrides = parse_overrides(args.set)
     if args.resume is None and args.config is None:
@@ -238,7 +224,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from stigmax import bench
+    from stigmax.evaluation import bench
 
     if args.what != "sim":
         raise SystemExit(f"unknown benchmark {args.what!r}; available: sim")
@@ -263,7 +249,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from stigmax.experiments import load, run_experiment
     from stigmax.experiments.spec import Training
     from stigmax.policies.learned import LearnedPolicy
-    from stigmax.train import load_run
+    from stigmax.training import load_run
 
     out = Path(args.out)
     exp = load(args.experiment, overrides={"episodes": args.episodes, "seed": args.seed})

@@ -19,7 +19,7 @@ that no episode mixes two stages.
 Phases. A stage may also change the *static* env config (``env_config``, e.g. ``num_agents``) and the
 number of parallel environments (``num_envs``). Consecutive stages with the same static settings form a
 *phase*, compiled once; :func:`split_phases` cuts a curriculum into phases and the runner
-(:func:`stigmax.train.train`) moves from one to the next when the phase's last stage promotes, carrying
+(:func:`stigmax.training.train`) moves from one to the next when the phase's last stage promotes, carrying
 parameters, optimiser and normaliser state over. A single-agent phase is then a batch of one-agent
 arenas instead of one live agent among idle slots: the same compute gives every update
 ``num_agents`` times more experience.

@@ -38,6 +38,7 @@ import optax
 from flax import struct
 
 from stigmax.algos import curriculum as cur
+from stigmax.algos.base import register_algorithm
 from stigmax.algos.offpolicy import (
     FeedForwardActor,
     OffPolicyConfig,
@@ -58,6 +59,7 @@ from stigmax.algos.ppo_core import masked_mean
 from stigmax.core import params as P
 from stigmax.core.env import MultiAgentEnv
 from stigmax.nets.core import POLICY_GAIN, kernel_initializer
+from stigmax.nets.description import ActorDescription, tanh_mlp_description
 
 Array = jax.Array
 PyTree = Any
@@ -168,6 +170,24 @@ class DeterministicActor(FeedForwardActor):
         low = jnp.asarray(self.low, jnp.float32)
         high = jnp.asarray(self.high, jnp.float32)
         return Deterministic(0.5 * (high + low) + 0.5 * (high - low) * self.unit(obs))
+
+    def describe(self, obs_dim: int, action_space: Any = None) -> ActorDescription:
+        """This actor's :class:`~stigmax.nets.description.ActorDescription`: its MLP and the
+        ``tanh`` head rescaled onto its own Box (``action_space`` is not needed).
+
+        Raises:
+            NotExportable: for an MLP without hidden layers.
+        """
+        del action_space
+        return tanh_mlp_description(
+            type(self).__name__,
+            obs_dim,
+            self.hidden,
+            self.activation,
+            self.layer_norm,
+            self.low,
+            self.high,
+        )
 
 
 def default_networks(env: MultiAgentEnv, config: DDPGConfig) -> tuple[nn.Module, nn.Module]:
@@ -364,7 +384,7 @@ def ddpg_policy(
     config: DDPGConfig | Mapping[str, Any] | None = None,
     actor: nn.Module | None = None,
 ) -> Any:
-    """A trained DDPG actor as a :class:`stigmax.policies.base.Policy`, without a trainer: acts with
+    """A trained DDPG actor as a :class:`stigmax.core.policy.Policy`, without a trainer: acts with
     ``μ(s)`` (no exploration noise). The actor is rebuilt by :func:`default_networks` from the config
     the parameters were trained with (or given)."""
     return learned_policy(
@@ -390,3 +410,6 @@ def make_train(
         critic: critic network.
     """
     return make_train_fn(DDPG, DDPGConfig, make_config, config, env, curriculum, actor, critic)
+
+
+register_algorithm("ddpg", DDPG, make_config, "multi-agent DDPG, shared parameters, Box actions")

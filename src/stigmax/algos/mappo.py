@@ -42,7 +42,7 @@ float32). The greedy policy acts with the Gaussian's mean, clipped to the bounds
 # correction is the other consistent choice; it is not needed here.)
 
 Returns and metrics are per episode: ``return`` is the sum of rewards over agents and steps, the scale
-:func:`stigmax.rollout.make_evaluate` reports; the critic learns per-agent returns.
+:func:`stigmax.evaluation.rollout.make_evaluate` reports; the critic learns per-agent returns.
 
 Devices. With ``shard=True`` the environment axis of everything batched (env states, observations,
 hidden states) is split across ``jax.devices()`` with :mod:`jax.sharding`; network params and optimiser
@@ -65,6 +65,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stigmax.algos import curriculum as cur
+from stigmax.algos.base import register_algorithm
 from stigmax.algos.ppo_core import (
     LossInfo,
     RunningMoments,
@@ -345,11 +346,11 @@ def _grid_shape(env: MultiAgentEnv, field: str) -> tuple[int, int, int]:
     Raises:
         ValueError: naming the field and the env when the env has no such grid layout.
     """
-    shape = getattr(env, field, None)
+    shape = env.obs_shape_chw if field == "obs_shape_chw" else env.state_shape_chw
     if shape is None or len(tuple(shape)) != 3:
         raise ValueError(
             f"mappo: encoder 'cnn' needs env.{field} = (C, H, W), the grid layout of its flat "
-            f"inputs; {getattr(env, 'env_id', type(env).__name__)} has {field} = {shape!r} "
+            f"inputs; {env.env_id} has {field} = {shape!r} "
             f"(use encoder 'mlp' for this env)"
         )
     return tuple(int(s) for s in shape)  # type: ignore[return-value]
@@ -362,8 +363,8 @@ def _graph_layout(env: MultiAgentEnv) -> tuple[int, int, int]:
         ValueError: naming the env when it has no such layout, or one that does not match its
             observation width or agent count.
     """
-    name = getattr(env, "env_id", type(env).__name__)
-    layout = getattr(env, "graph_layout", None)
+    name = env.env_id
+    layout = env.graph_layout
     if layout is None or len(tuple(layout)) != 3:
         raise ValueError(
             f"mappo: encoder 'gcn' needs env.graph_layout = (local_dim, msg_dim, num_agents), the "
@@ -423,7 +424,7 @@ class MAPPO:
     """
 
     CARRIED_FIELDS = ("actor_params", "critic_params", "actor_opt", "critic_opt", "value_stats")
-    """The :class:`TrainState` fields a curriculum phase switch keeps (``stigmax.train.transfer``)."""
+    """The :class:`TrainState` fields a curriculum phase switch keeps (``stigmax.training.transfer``)."""
 
     def __init__(
         self,
@@ -465,7 +466,7 @@ class MAPPO:
         if len(cur.split_phases(self.curriculum)) > 1:
             raise ValueError(
                 "this curriculum changes env_config or num_envs between stages (several phases); "
-                "one trainer runs one phase: train it with stigmax.train.train, which switches "
+                "one trainer runs one phase: train it with stigmax.training.train, which switches "
                 "phases, or give each phase its own MAPPO"
             )
         probe_metrics = self._metric_names()
@@ -861,3 +862,8 @@ def make_train(
 
     train.trainer = trainer  # type: ignore[attr-defined]
     return train
+
+
+register_algorithm(
+    "mappo", MAPPO, make_config, "recurrent MAPPO / IPPO (critic: global or local), PPO family"
+)

@@ -348,7 +348,7 @@ class OffPolicyTrainer:
     ``metric_names``) mean what they mean on :class:`stigmax.algos.mappo.MAPPO`.
 
     A subclass sets ``NAME`` (error prefix), ``CARRIED_FIELDS`` (what a curriculum phase switch keeps:
-    ``stigmax.train.transfer``), ``LEARNER_FIELDS`` (the state fields a gradient step
+    ``stigmax.training.transfer``), ``LEARNER_FIELDS`` (the state fields a gradient step
     reads and writes, ``grad_steps`` last), ``LEARN_METRICS``, ``state_cls`` and implements
     ``default_networks``, ``init_learner``, ``learn_step`` and ``explore``.
     """
@@ -460,8 +460,8 @@ class OffPolicyTrainer:
         return jnp.where(grad_steps % self.config.target_update_every == 0, self.config.tau, 0.0)
 
     def policy(self, actor_params: PyTree, deterministic: bool = True) -> Any:
-        """The trained actor as a :class:`stigmax.policies.base.Policy` (greedy by default), for
-        :func:`stigmax.rollout.evaluate`, rendering and export."""
+        """The trained actor as a :class:`stigmax.core.policy.Policy` (greedy by default), for
+        :func:`stigmax.evaluation.rollout.evaluate`, rendering and export."""
         from stigmax.policies.learned import LearnedPolicy
 
         return LearnedPolicy(self.env, self.actor, actor_params, deterministic)
@@ -667,7 +667,7 @@ def learned_policy(
     deterministic: bool = True,
     actor: nn.Module | None = None,
 ) -> Any:
-    """A trained off-policy actor as a :class:`stigmax.policies.base.Policy`, without a trainer: the
+    """A trained off-policy actor as a :class:`stigmax.core.policy.Policy`, without a trainer: the
     actor is rebuilt by ``networks(env, config)`` (or given)."""
     from stigmax.policies.learned import LearnedPolicy
 

@@ -40,7 +40,7 @@ until then). ``env_steps`` counts environment steps summed over environments, as
 runs under ``jit``/``lax.scan``, so a checkpoint of it resumes training exactly.
 
 Returns and metrics are per episode: ``episode/return`` is the sum of rewards over agents and steps (the
-scale :func:`stigmax.rollout.make_evaluate` reports); the critics learn per-agent returns.
+scale :func:`stigmax.evaluation.rollout.make_evaluate` reports); the critics learn per-agent returns.
 
 The actor keeps the call convention of :class:`stigmax.nets.Actor` (``step(carry, obs, reset) -> (carry,
 dist)`` with an empty ``(B, 0)`` carry, a distribution with ``sample`` and ``mode``), so
@@ -72,6 +72,7 @@ import optax
 from flax import struct
 
 from stigmax.algos import curriculum as cur
+from stigmax.algos.base import register_algorithm
 from stigmax.algos.offpolicy import (
     FeedForwardActor,
     OffPolicyConfig,
@@ -93,6 +94,7 @@ from stigmax.algos.ppo_core import masked_mean
 from stigmax.core import params as P
 from stigmax.core.env import MultiAgentEnv
 from stigmax.nets.core import POLICY_GAIN, kernel_initializer
+from stigmax.nets.description import ActorDescription, tanh_mlp_description
 
 Array = jax.Array
 PyTree = Any
@@ -274,6 +276,25 @@ class SquashedGaussianActor(FeedForwardActor):
             high=jnp.asarray(self.high, jnp.float32),
         )
 
+    def describe(self, obs_dim: int, action_space: Any = None) -> ActorDescription:
+        """This actor's :class:`~stigmax.nets.description.ActorDescription`: its MLP and the
+        ``tanh`` of its mean head rescaled onto its own Box (the log-std head is not described;
+        ``action_space`` is not needed).
+
+        Raises:
+            NotExportable: for an MLP without hidden layers.
+        """
+        del action_space
+        return tanh_mlp_description(
+            type(self).__name__,
+            obs_dim,
+            self.hidden,
+            self.activation,
+            self.layer_norm,
+            self.low,
+            self.high,
+        )
+
 
 def default_networks(env: MultiAgentEnv, config: SACConfig) -> tuple[nn.Module, nn.Module]:
     """The actor and twin critic for ``env``'s Box and ``config``'s sizes."""
@@ -371,7 +392,7 @@ class SAC(OffPolicyTrainer):
     state_cls = TrainState
 
     CARRIED_FIELDS = (*LEARNER_FIELDS, "buffer")
-    """The :class:`TrainState` fields a curriculum phase switch keeps (``stigmax.train.transfer``):
+    """The :class:`TrainState` fields a curriculum phase switch keeps (``stigmax.training.transfer``):
     the learner and its replay buffer (off-policy rows stay valid across env changes)."""
 
     def __init__(
@@ -512,7 +533,7 @@ def sac_policy(
     deterministic: bool = True,
     actor: nn.Module | None = None,
 ) -> Any:
-    """A trained SAC actor as a :class:`stigmax.policies.base.Policy`, without a trainer.
+    """A trained SAC actor as a :class:`stigmax.core.policy.Policy`, without a trainer.
 
     For evaluation code that has only the parameters (e.g. from a checkpoint's ``actor_params``) and
     the config they were trained with: the actor is rebuilt by :func:`default_networks` (or given).
@@ -541,6 +562,10 @@ def make_train(
     """
     return make_train_fn(SAC, SACConfig, make_config, config, env, curriculum, actor, critic)
 
+
+register_algorithm(
+    "sac", SAC, make_config, "multi-agent Soft Actor-Critic, shared parameters, Box actions"
+)
 
 __all__ = [
     "LEARNER_FIELDS",

@@ -75,6 +75,18 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
     nan_metrics: tuple[str, ...] = ()
     """Prefixes of metrics that are NaN until their event happens (e.g. the time of the k-th
     delivery); every other metric is always finite."""
+    default_metric: str = "return"
+    """The episode metric that reports, experiments and ``stigmax run`` lead with when none is
+    named (``return`` is every env's; a scenario names its task metric, e.g. ``food_delivered``)."""
+    obs_shape_chw: tuple[int, int, int] | None = None
+    """``(C, H, W)`` when the observation is a grid flattened channel-major (``encoder='cnn'``
+    reads it); ``None`` for a flat feature vector."""
+    state_shape_chw: tuple[int, int, int] | None = None
+    """``(C, H, W)`` of the global state when it is a grid (a centralized CNN critic reads it)."""
+    graph_layout: tuple[int, int, int] | None = None
+    """``(local_dim, msg_dim, num_agents)`` when the observation carries a graph block (the local
+    features, the delivered message, then per robot the received mask, link quality and
+    proximity; ``encoder='gcn'`` and export read it); ``None`` without one."""
     config: Any
     _default_params: Any
 
@@ -154,8 +166,14 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
         return state.alive  # type: ignore[attr-defined]
 
     def render_scene(self, state: StateT, params: ParamsT | None = None) -> Any:
-        """A numpy :class:`stigmax.render.Scene` of one (unbatched) state, for frames and viewers."""
+        """A numpy :class:`stigmax.core.scene.Scene` of one (unbatched) state, for frames and
+        viewers."""
         raise NotImplementedError(f"{self.env_id} does not render")
+
+    @property
+    def unwrapped(self) -> MultiAgentEnv:
+        """The innermost scenario: the env itself (a :class:`Wrapper` returns the one it wraps)."""
+        return self
 
     # ---------------------------------------------------------------- public API
     def _params(self, params: ParamsT | None) -> ParamsT:
@@ -250,10 +268,20 @@ class Wrapper(MultiAgentEnv):
     """Base for wrappers: delegates everything to the wrapped env; override what changes."""
 
     def __init__(self, env: MultiAgentEnv):
+        if not isinstance(env, MultiAgentEnv):
+            raise TypeError(
+                f"{type(self).__name__} wraps a MultiAgentEnv (e.g. stigmax.make('foraging-v0')), "
+                f"got {type(env).__name__} {env!r}"
+            )
         self.env = env
         self.env_id = env.env_id
         self.config = env.config
         self._default_params = env.default_params
+        self.nan_metrics = env.nan_metrics
+        self.default_metric = env.default_metric
+        self.obs_shape_chw = env.obs_shape_chw
+        self.state_shape_chw = env.state_shape_chw
+        self.graph_layout = env.graph_layout
 
     @property
     def num_agents(self) -> int:

@@ -1,15 +1,20 @@
-"""Versioned scenario ids: ``register``, ``make``, ``list_envs``.
+"""Versioned scenario ids: ``register``, ``make``, ``list_envs``, and the discovery that fills them.
 
-A dict, not an if/elif chain: registering is one call in the scenario's module, and ``make`` forwards
-keyword overrides to the scenario, which rejects unknown keys and out-of-range values.
+Registering is one call in the scenario's module; ``make`` forwards keyword overrides to the
+scenario, which rejects unknown keys and out-of-range values. Scenarios are found, not listed: every
+sub-package of :mod:`stigmax.scenarios`, then every module named in the ``stigmax.scenarios``
+entry-point group of an installed distribution (see ``docs/scenarios.md``).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import pkgutil
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from typing import Any
 
 from stigmax.core.env import MultiAgentEnv
@@ -28,15 +33,12 @@ class EnvSpec:
 
 _REGISTRY: dict[str, EnvSpec] = {}
 
-# Modules that register scenarios when imported; ``make`` imports them lazily so ``import stigmax``
-# stays light and free of side effects beyond filling this table.
-_SCENARIO_MODULES = (
-    "stigmax.scenarios.foraging",
-    "stigmax.scenarios.flocking",
-    "stigmax.scenarios.search_track",
-    "stigmax.scenarios.boxes",
-    "stigmax.scenarios.urban",
-)
+ENTRY_POINT_GROUP = "stigmax.scenarios"
+"""Entry-point group of scenarios in other packages: ``name = "my_package.my_scenario"`` names a
+module that calls :func:`register` when imported."""
+
+BUILTIN_PACKAGE = "stigmax.scenarios"
+_loaded = False
 
 
 def register(env_id: str, entry_point: Callable[..., MultiAgentEnv], description: str = "") -> None:
@@ -53,20 +55,48 @@ def register(env_id: str, entry_point: Callable[..., MultiAgentEnv], description
     _REGISTRY[env_id] = EnvSpec(env_id, entry_point, description)
 
 
-def _load_all() -> None:
-    for module in _SCENARIO_MODULES:
-        importlib.import_module(module)
+def load_scenarios() -> None:
+    """Imports every scenario once: the built-in packages, then the installed entry points.
+
+    The built-ins are found by name (``importlib``), not imported statically, so this module stays
+    below the scenarios it discovers.
+
+    Raises:
+        ImportError: a scenario module failed to import; the message names it (nothing is hidden:
+            a broken scenario must not silently vanish from ``stigmax list``).
+    """
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True  # first, so a scenario that calls list_envs() while importing does not recurse
+    try:
+        spec_ = importlib.util.find_spec(BUILTIN_PACKAGE)
+        assert spec_ is not None and spec_.submodule_search_locations is not None
+        for info in sorted(pkgutil.iter_modules(spec_.submodule_search_locations)):
+            if info.ispkg:
+                importlib.import_module(f"{BUILTIN_PACKAGE}.{info.name}")
+        for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+            try:
+                ep.load()
+            except Exception as e:
+                raise ImportError(
+                    f"scenario entry point {ep.name!r} = {ep.value!r} (group {ENTRY_POINT_GROUP!r}) "
+                    f"failed to import: {type(e).__name__}: {e}"
+                ) from e
+    except BaseException:
+        _loaded = False  # the next call tries again and raises the same error
+        raise
 
 
 def list_envs() -> list[str]:
     """All registered scenario ids, sorted."""
-    _load_all()
+    load_scenarios()
     return sorted(_REGISTRY)
 
 
 def spec(env_id: str) -> EnvSpec:
     """The registry entry of ``env_id``; raises ``ValueError`` listing the known ids."""
-    _load_all()
+    load_scenarios()
     if env_id not in _REGISTRY:
         raise ValueError(f"unknown env id {env_id!r}; registered: {', '.join(sorted(_REGISTRY))}")
     return _REGISTRY[env_id]

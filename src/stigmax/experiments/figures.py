@@ -42,7 +42,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 def _mean_ci(values: np.ndarray) -> tuple[float, float]:
     """Mean and CI half-width of the finite values (NaN: the episode has no value)."""
-    from stigmax.cli import summarize
+    from stigmax.evaluation.summary import summarize
 
     values = np.asarray(values, np.float64)
     values = values[np.isfinite(values)]
@@ -274,11 +274,11 @@ def cumulative(
 def training_curves(
     runs: Mapping[str, Sequence[Path]],
     path: Path,
-    metric: str = "eval/food_delivered",
+    metric: str = "eval/return",
     title: str = "",
 ) -> Path:
     """``metric`` from each run's ``metrics.jsonl`` against env steps: mean over seeds, min–max band."""
-    from stigmax.runlog import MetricsLog
+    from stigmax.training.runlog import MetricsLog
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.0, 3.6))

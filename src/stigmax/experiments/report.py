@@ -28,10 +28,10 @@ def _fmt(x: float) -> str:
 
 
 def _means_table(frame: Any, study: Study) -> list[str]:
-    from stigmax.cli import summarize
+    from stigmax.evaluation.summary import summarize
 
     factors = [f for f in study.factors if frame[f].nunique() > 1 or f == "policy"]
-    metrics = list(study.metrics) or ["food_delivered"]
+    metrics = list(study.metrics)
     head = "| " + " | ".join([*map(F._pretty, factors), "n", *map(F._pretty, metrics)]) + " |"
     lines = [head, "|" + "---|" * len(factors) + "---:|" * (1 + len(metrics))]
     keys = [frame[f].map(level_label) for f in factors]
@@ -74,7 +74,7 @@ def _figure(
     out = root / FIGURES_DIR / f"{study.name}_{i}_{fig['kind']}.png"
     title = fig.get("title", "")
     frame = select(frame, fig.get("where"))
-    metrics = list(fig.get("metrics") or [fig.get("metric", "food_delivered")])
+    metrics = list(fig.get("metrics") or [fig.get("metric", exp.default_metric)])
     if fig["kind"] == "bars":
         return F.bars(frame, metrics, fig["x"], out, fig.get("hue"), title)
     if fig["kind"] == "lines":
@@ -88,11 +88,11 @@ def _figure(
         t: [exp.training[t].run_dir(root, s) for s in exp.training[t].seeds]
         for t in fig.get("trainings") or list(exp.training)
     }
-    return F.training_curves(runs, out, fig.get("metric", "eval/food_delivered"), title)
+    return F.training_curves(runs, out, fig.get("metric", exp.training_report.eval_metric), title)
 
 
 def _training_lines(exp: Experiment, root: Path) -> list[str]:
-    from stigmax.runlog import MetricsLog
+    from stigmax.training.runlog import MetricsLog
 
     if not exp.training:
         return []
@@ -142,7 +142,7 @@ def logged_series(
 ) -> tuple[list[float], list[int]] | None:
     """``(values, env_steps)`` of ``key`` in one training seed's ``metrics.jsonl``, in log order
     (records without it skipped); None when the run has no metrics file yet."""
-    from stigmax.runlog import MetricsLog
+    from stigmax.training.runlog import MetricsLog
 
     path = training.run_dir(root, seed) / "metrics.jsonl"
     if not path.is_file():

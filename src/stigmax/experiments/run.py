@@ -54,11 +54,11 @@ def _comparable(config: dict[str, Any]) -> dict[str, Any]:
 def stored_config_matches(training: Training, seed: int, run_dir: Path) -> bool:
     """Whether the run in ``run_dir`` was trained with the config ``training`` asks for ``seed``.
 
-    Both sides go through :func:`stigmax.train.build` (the stored one too), so a run written before
+    Both sides go through :func:`stigmax.training.build` (the stored one too), so a run written before
     a config field was added compares with its default filled in (what the run did), and through
     YAML, so tuples and lists compare equal.
     """
-    from stigmax.train import build, load_config
+    from stigmax.training import build, load_config
 
     def resolved(config: dict[str, Any]) -> dict[str, Any]:
         return _comparable(yaml.safe_load(yaml.safe_dump(build(config).config)))
@@ -74,7 +74,7 @@ def ensure_trained(training: Training, seed: int, root: str | Path) -> str:
     A run directory that exists but was trained with a different config is an error, not silently
     reused: the experiment's results would otherwise describe a policy it did not specify.
     """
-    from stigmax.train import is_run_dir, train
+    from stigmax.training import is_run_dir, train
 
     run_dir = training.run_dir(Path(root), seed)
     overrides = training.overrides(seed)
@@ -96,7 +96,7 @@ _RUNS: dict[str, Any] = {}
 
 
 def _load_run(run_dir: str) -> Any:
-    from stigmax.train import load_run
+    from stigmax.training import load_run
 
     if run_dir not in _RUNS:
         _RUNS[run_dir] = load_run(run_dir)
@@ -124,9 +124,9 @@ def _evaluate_controller(cell: Cell, root: str | Path, env: Any, key: Any, param
     """
     import jax
 
-    from stigmax.policies import make_policy
+    from stigmax.evaluation.rollout import make_evaluate
     from stigmax.policies.learned import LearnedPolicy
-    from stigmax.rollout import make_evaluate
+    from stigmax.training import make_policy
 
     assert cell.factory is not None and cell.modules is not None
     horizon = int(params.max_steps)
@@ -179,10 +179,9 @@ def evaluate_cell(cell: Cell, root: str | Path) -> dict[str, Any]:
     import jax
 
     from stigmax.core.registry import make
-    from stigmax.policies import make_policy
+    from stigmax.evaluation.rollout import make_evaluate
     from stigmax.policies.learned import LearnedPolicy
-    from stigmax.rollout import make_evaluate
-    from stigmax.train import is_run_dir
+    from stigmax.training import is_run_dir, make_policy
 
     t0 = time.perf_counter()
     env = make(cell.env, **cell.overrides)
@@ -295,7 +294,7 @@ def write_table(frame: Any, path: Path) -> None:
 
 # ----------------------------------------------------------------------------------- executors
 def _progress(total: int, done: int, enabled: bool, what: str) -> Any:
-    from stigmax.runlog import Progress
+    from stigmax.training.runlog import Progress
 
     return Progress(total, initial=done, enabled=enabled, description=what, unit=what)
 

@@ -120,7 +120,7 @@ class TrainingReport:
     or above each training's ``threshold`` (the env steps to reach it; None: no such table).
     """
 
-    eval_metric: str = "eval/food_delivered"
+    eval_metric: str = "eval/return"
     stability_metric: str | None = None
     drop_threshold: float = 0.1
     threshold_metric: str | None = None
@@ -277,6 +277,9 @@ class Experiment:
     quick: bool = False
     training_report: TrainingReport = dataclasses.field(default_factory=lambda: TrainingReport())
     controllers: dict[str, Controller] = dataclasses.field(default_factory=dict)
+    default_metric: str = "return"
+    """The env's :attr:`~stigmax.core.env.MultiAgentEnv.default_metric`: what a study without
+    ``metrics``, a figure without ``metric`` and the training report lead with."""
 
     # -------------------------------------------------------------------------------- expansion
     def study_cells(self) -> list[StudyCell]:
@@ -515,7 +518,7 @@ def parse(
     """
     from stigmax.core.registry import make
     from stigmax.policies import list_policies
-    from stigmax.train import is_run_dir
+    from stigmax.training import is_run_dir
 
     raw = copy.deepcopy(dict(_require(raw, "experiment")))
     if quick:
@@ -532,7 +535,7 @@ def parse(
         )
     env_id = str(raw["env"])
     env_config = dict(_require(raw.get("env_config") or {}, "env_config"))
-    make(env_id, **env_config)
+    default_metric = make(env_id, **env_config).default_metric
     seed = raw.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"experiment 'seed' must be an integer >= 0, got {seed!r}")
@@ -576,7 +579,7 @@ def parse(
     stability = tr.get("stability_metric")
     threshold_metric = tr.get("threshold_metric")
     training_report = TrainingReport(
-        str(tr.get("eval_metric", "eval/food_delivered")),
+        str(tr.get("eval_metric", f"eval/{default_metric}")),
         None if stability is None else str(stability),
         threshold,
         None if threshold_metric is None else str(threshold_metric),
@@ -629,7 +632,7 @@ def parse(
                 finding=str(s.get("finding", "")).strip(),
                 factors=factors,
                 fixed=dict(_require(s.get("fixed") or {}, f"{where}.fixed")),
-                metrics=tuple(s.get("metrics") or ()),
+                metrics=tuple(s.get("metrics") or (default_metric,)),
                 analyses=analyses,
                 figures=figures,
                 episodes=_positive_int(s.get("episodes", episodes), f"{where}.episodes"),
@@ -651,6 +654,7 @@ def parse(
         quick=quick,
         training_report=training_report,
         controllers=controllers,
+        default_metric=default_metric,
     )
     checked: set[str] = set()
     for sc in exp.study_cells():

@@ -32,11 +32,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from stigmax.nets.description import ActorDescription, NotExportable, box_bounds
 
 Array = jax.Array
 Initializer = Callable[..., Array]
@@ -882,6 +885,57 @@ class Actor(nn.Module):
     def initialize_carry(self, batch: int) -> Array:
         """The trunk's initial carry for ``batch`` rows."""
         return initial_carry(batch, self.hidden, self.recurrent)
+
+    def describe(self, obs_dim: int, action_space: Any = None) -> ActorDescription:
+        """This actor's :class:`~stigmax.nets.description.ActorDescription` for rows of ``obs_dim``.
+
+        A Gaussian head needs ``action_space``, the env's Box, for the bounds its mean is clipped
+        to. For ``gcn`` the width fixes the described swarm size ``N = (obs_dim - local_dim -
+        msg_dim) / 3`` (the weights run on any ``N``).
+
+        Raises:
+            NotExportable: for a ``cnn`` encoder, a ``gcn`` layout that does not fit ``obs_dim``,
+                or a Gaussian head without a matching Box.
+        """
+        graph: dict[str, Any] = {}
+        if self.encoder == "gcn":
+            layout = tuple(int(s) for s in self.graph_layout)
+            if len(layout) != 3:
+                raise NotExportable(
+                    "a gcn actor needs graph_layout (local_dim, msg_dim, num_agents), "
+                    f"got {layout!r}"
+                )
+            local_dim, msg_dim, _ = layout
+            extra = int(obs_dim) - local_dim - msg_dim
+            if extra < 3 or extra % 3:
+                raise NotExportable(
+                    f"a gcn actor with local_dim {local_dim} and msg_dim {msg_dim} needs "
+                    "observations of width local_dim + msg_dim + 3N (N >= 1 agents), "
+                    f"got {obs_dim}"
+                )
+            graph = dict(encoder="gcn", graph_layout=(local_dim, msg_dim, extra // 3))
+        elif self.encoder != "mlp":
+            kind = "convolutional" if self.encoder == "cnn" else f"{self.encoder!r}-encoder"
+            raise NotExportable(
+                f"{kind} policies are not exportable yet: this run's actor uses encoder "
+                f"{self.encoder!r}; ONNX export builds MLP and graph-encoder (gcn) actors, with "
+                "or without a GRU, only"
+            )
+        common = dict(
+            obs_dim=int(obs_dim),
+            hidden=int(self.hidden),
+            mlp_layers=int(self.mlp_layers),
+            activation=str(self.activation),
+            layer_norm=bool(self.layer_norm),
+            recurrent=bool(self.recurrent),
+            **graph,
+        )
+        if self.continuous_dim is not None:
+            low, high, shape = box_bounds(action_space, int(self.continuous_dim))
+            return ActorDescription(
+                **common, head="gaussian", low=low, high=high, action_shape=shape
+            )
+        return ActorDescription(**common, nvec=tuple(int(n) for n in self.num_actions))
 
 
 class Critic(nn.Module):

@@ -1,5 +1,17 @@
-"""Scripted baselines as vectorized policies with the signature of a learned one."""
+"""Policies above the scenarios: the learned policy (a trained actor behind the
+:class:`~stigmax.core.policy.Policy` interface). The interface, :class:`RandomPolicy` and the
+registry of scripted policies live in :mod:`stigmax.core.policy` (re-exported here); each scenario's
+scripted baselines live in its package, ``stigmax.scenarios.<name>.baselines``."""
 
-from stigmax.policies.base import Policy, RandomPolicy, list_policies, make_policy, register_policy
+from stigmax.core.policy import Policy, RandomPolicy, list_policies, make_policy, register_policy
+from stigmax.policies.learned import LearnedPolicy, observation_width_for
 
-__all__ = ["Policy", "RandomPolicy", "list_policies", "make_policy", "register_policy"]
+__all__ = [
+    "LearnedPolicy",
+    "Policy",
+    "RandomPolicy",
+    "list_policies",
+    "make_policy",
+    "observation_width_for",
+    "register_policy",
+]

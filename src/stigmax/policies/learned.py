@@ -1,4 +1,4 @@
-"""A trained actor network behind the :class:`~stigmax.policies.base.Policy` interface.
+"""A trained actor network behind the :class:`~stigmax.core.policy.Policy` interface.
 
 So that evaluation, rendering and export treat learned and scripted swarms alike, the trained actor
 acts with the scripted baselines' signature: ``act(key, obs (N, F), carry) -> (actions, carry)``, the
@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
+from stigmax.core.policy import Policy
 from stigmax.core.spaces import Box, Discrete, Space
-from stigmax.policies.base import Policy
 
 Array = jax.Array
 
@@ -60,7 +60,7 @@ def observation_width_for(
     have = int(env.observation_space().shape[-1])
     if have == trained_width:
         return None
-    layout = getattr(env, "graph_layout", None)
+    layout = env.graph_layout
     trained_layout = tuple(getattr(actor, "graph_layout", ()) or ())
     if (
         getattr(actor, "encoder", None) == "gcn"

@@ -37,6 +37,8 @@ class FrameStack(Wrapper):
             raise ValueError("FrameStack needs flat (vector) observations")
         super().__init__(env)
         self.num_frames = num_frames
+        self.obs_shape_chw = None  # k stacked vectors are no longer one grid or graph block
+        self.graph_layout = None
 
     def _stacked(self, frames: Array) -> Array:
         return jnp.concatenate(list(frames), axis=-1)

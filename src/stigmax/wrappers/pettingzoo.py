@@ -102,23 +102,41 @@ class PettingZooParallelEnv(ParallelEnv):
     """A stigmax :class:`~stigmax.core.env.MultiAgentEnv` as a PettingZoo ``ParallelEnv``.
 
     Args:
-        env: the scenario (or wrapped scenario) to expose.
+        env: the scenario (or wrapped scenario) to expose, or a registered env id
+            (``PettingZooParallelEnv("foraging-v0", num_agents=8)``).
         params: env params to run with; ``None`` uses ``env.default_params``.
         render_mode: ``"rgb_array"`` to let :meth:`render` return frames, or ``None``.
+        **env_overrides: with an env id, the overrides ``stigmax.make`` gets.
 
     Raises:
-        ValueError: for an unsupported ``render_mode``.
+        ValueError: for an unsupported ``render_mode``, an unknown env id or override.
+        TypeError: for an ``env`` that is neither a stigmax env nor an env id.
     """
 
     def __init__(
         self,
-        env: MultiAgentEnv,
+        env: MultiAgentEnv | str,
         params: Any = None,
         render_mode: str | None = None,
+        **env_overrides: Any,
     ) -> None:
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(
                 f"unsupported render_mode {render_mode!r}; allowed: None, {', '.join(RENDER_MODES)}"
+            )
+        if isinstance(env, str):
+            from stigmax.core.registry import make
+
+            env = make(env, **env_overrides)  # an unknown id or override raises, naming it
+        elif env_overrides:
+            raise ValueError(
+                f"PettingZooParallelEnv: overrides {sorted(env_overrides)} are for an env id; "
+                "pass them to stigmax.make, or give the env id instead of an env"
+            )
+        if not isinstance(env, MultiAgentEnv):
+            raise TypeError(
+                "PettingZooParallelEnv: 'env' must be a stigmax MultiAgentEnv or a registered env "
+                f"id such as 'foraging-v0', got {type(env).__name__} {env!r}"
             )
         self.env = env
         self.params = env.default_params if params is None else params

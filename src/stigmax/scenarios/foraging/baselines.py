@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 
 from stigmax.core.env import MultiAgentEnv
-from stigmax.policies.base import Policy, register_policy
-from stigmax.scenarios.foraging import OBS, ForagingEnv
+from stigmax.core.policy import Policy, register_policy
+from stigmax.scenarios.foraging.env import OBS, ForagingEnv
 
 Array = jax.Array
 

@@ -52,7 +52,7 @@ Actions (``action_mode``, static)
       (the nearest remaining waypoint, else hold): the command the observation suggests in its last
       two local features, in every mode. The refinement module (DDPG) sees that command and learns
       to correct whatever coarse command it is given; the hierarchical policy puts its MAPPO
-      module's coarse command in those two features instead (:mod:`stigmax.policies.urban`).
+      module's coarse command in those two features instead (:mod:`stigmax.scenarios.urban.baselines`).
 
 Observation (per robot; :data:`LOCAL_FEATURES` then the graph block)
     The local block (``local_dim`` features): position / size, heading (sin, cos), speeds, share of
@@ -304,6 +304,8 @@ class UrbanState(EnvState):
 
 class UrbanEnv(MultiAgentEnv[UrbanState, UrbanParams]):
     """See the module docstring."""
+
+    default_metric = "mission_complete"
 
     env_id = "urban-v0"
 
@@ -899,7 +901,7 @@ class UrbanEnv(MultiAgentEnv[UrbanState, UrbanParams]):
         ).astype(jnp.float32)
 
     def render_scene(self, state: UrbanState, params: UrbanParams | None = None) -> Any:
-        from stigmax.render.scene import Scene
+        from stigmax.core.scene import Scene
 
         params = self._params(params)
         s = jax.device_get(state)
@@ -953,3 +955,23 @@ register(
     _make,
     "Hierarchical urban swarm: delivery robots, traffic, lossy radio with shadowing (seeds/004).",
 )
+
+__all__ = [
+    "ACTION_MODES",
+    "CONTACT_TOL",
+    "LOCAL_FEATURES",
+    "NEAR",
+    "NUM_MSG",
+    "NUM_REGIONS",
+    "OPTION_OFFSET",
+    "UrbanConfig",
+    "UrbanEnv",
+    "UrbanParams",
+    "UrbanState",
+    "coarse_command",
+    "local_features",
+    "option_block",
+    "option_names",
+    "refined",
+    "scripted_option",
+]

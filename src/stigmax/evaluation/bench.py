@@ -55,9 +55,9 @@ def measure_one(
     import jax
     import jax.numpy as jnp
 
-    import stigmax
+    from stigmax.core.registry import make
 
-    env = stigmax.make(env_id, num_agents=num_agents, **overrides)
+    env = make(env_id, num_agents=num_agents, **overrides)
     params = env.default_params
     space = env.action_space()
     # Chunk length: about 1e6 agent-steps per chunk, between 10 and 2000 steps.
@@ -130,7 +130,7 @@ def run_grid(
         cmd = [
             sys.executable,
             "-m",
-            "stigmax.bench",
+            "stigmax.evaluation.bench",
             env_id,
             str(agents),
             str(envs),

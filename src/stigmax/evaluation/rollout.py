@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
-from stigmax.policies.base import Policy
+from stigmax.core.policy import Policy
 
 Array = jax.Array
 

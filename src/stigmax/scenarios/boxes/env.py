@@ -5,7 +5,7 @@ and carry them to a nest. A small box needs one robot; a big one needs two gripp
 may move unpredictably until gripped. The env holds the physical rules (gripping on contact, the
 anchored wait at a big box, release at the nest); which behaviour drives a robot when is the
 controller's business: the document's finite-state machine with PPO, PSO or scripted modules
-(:mod:`stigmax.policies.boxes`) or an end-to-end policy.
+(:mod:`stigmax.scenarios.boxes.baselines`) or an end-to-end policy.
 
 World (defaults are the document's where it gives them)
     A walled ``arena_size`` square (3 × 3 m), a nest disc of ``nest_radius`` 0.2 m at
@@ -239,6 +239,7 @@ class BoxesEnv(MultiAgentEnv[BoxesState, BoxesParams]):
 
     env_id = "boxes-v0"
     nan_metrics = ("time_item_", "path_item_")
+    default_metric = "items_delivered"
 
     def __init__(self, **overrides: Any):
         self._configure(BoxesConfig, BoxesParams, overrides)
@@ -844,7 +845,7 @@ class BoxesEnv(MultiAgentEnv[BoxesState, BoxesParams]):
 
     # ------------------------------------------------------------------ rendering
     def render_scene(self, state: BoxesState, params: BoxesParams | None = None) -> Any:
-        from stigmax.render.scene import Scene
+        from stigmax.core.scene import Scene
 
         params = self._params(params)
         s = jax.device_get(state)

@@ -216,6 +216,8 @@ class ForagingState(EnvState):
 class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
     """Stigmergic foraging; see the module docstring for the full specification."""
 
+    default_metric = "food_delivered"
+
     env_id = "foraging-v0"
 
     def __init__(self, **overrides: Any):
@@ -701,7 +703,7 @@ class ForagingEnv(MultiAgentEnv[ForagingState, ForagingParams]):
 
     # ------------------------------------------------------------------ rendering
     def render_scene(self, state: ForagingState, params: ForagingParams | None = None) -> Any:
-        from stigmax.render.scene import Scene
+        from stigmax.core.scene import Scene
 
         s = jax.device_get(state)
         size = self.config.arena_size

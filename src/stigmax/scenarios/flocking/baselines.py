@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
-from stigmax.policies.base import Policy, register_policy
+from stigmax.core.policy import Policy, register_policy
 
 Array = jax.Array
 

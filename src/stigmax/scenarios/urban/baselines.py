@@ -39,8 +39,8 @@ import jax
 import jax.numpy as jnp
 
 from stigmax.core.env import MultiAgentEnv
-from stigmax.policies.base import Policy, register_policy
-from stigmax.scenarios.urban import (
+from stigmax.core.policy import Policy, register_policy
+from stigmax.scenarios.urban.env import (
     NUM_MSG,
     NUM_REGIONS,
     UrbanEnv,
@@ -294,8 +294,7 @@ class UrbanHierarchical(_UrbanPolicy):
 
     def options(self, key: Array, obs: Array, carry: Any) -> tuple[Array, Any]:
         """``(N,)`` int options of the coarse module and its new carry."""
-        act = getattr(self.coarse, "act_raw", self.coarse.act)
-        raw, carry = act(key, obs, carry)
+        raw, carry = self.coarse.act_raw(key, obs, carry)
         raw = jnp.asarray(raw)
         return raw.reshape(raw.shape[0], -1)[:, 0].astype(jnp.int32), carry
 
@@ -315,16 +314,13 @@ class UrbanHierarchical(_UrbanPolicy):
 def make_urban_hier(
     env: MultiAgentEnv, *, coarse: Policy | str, refine: Policy | str | None = None
 ) -> UrbanHierarchical:
-    """``urban_hier``: the hierarchical policy from modules (Policy instances or run dirs)."""
+    """``urban_hier``: the hierarchical policy from modules (Policy instances; a run directory is
+    loaded into one by :func:`stigmax.training.make_policy`)."""
     checked_env(env, UrbanHierarchical.name)
 
     def module(arg: str, value: Any) -> Policy | None:
         if value is None or isinstance(value, Policy):
             return value
-        from stigmax.train import is_run_dir, load_policy
-
-        if isinstance(value, str) and is_run_dir(value):
-            return load_policy(value, env)
         raise ValueError(
             f"urban_hier {arg} = {value!r} is not allowed; allowed: a Policy instance or the "
             "directory of a trained run"

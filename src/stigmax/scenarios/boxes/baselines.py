@@ -4,7 +4,7 @@ The document (section 3.2, fig. 2) splits foraging into phases: *searching* (a l
 module), *gripping*, *waiting* (a big box needs a second robot), *transporting* (a learned module)
 and *release/return*. Only searching and transporting need intelligence; the other phases are
 scripted. :class:`BoxesFSM` is that controller, one finite-state machine per robot, with the two
-intelligent phases delegated to any :class:`~stigmax.policies.base.Policy` (scripted, PSO or a
+intelligent phases delegated to any :class:`~stigmax.core.policy.Policy` (scripted, PSO or a
 trained network), so the modules can be compared and swapped one at a time:
 
 * :class:`ScriptedSearch` (``boxes_search_scripted``): phototaxis, random wander in the dark,
@@ -38,8 +38,8 @@ import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
 from stigmax.core.kinematics import wrap_angle
-from stigmax.policies.base import Policy, register_policy
-from stigmax.scenarios.boxes import LIGHT_ANGLES, NUM_OBS, OBS, BoxesEnv
+from stigmax.core.policy import Policy, register_policy
+from stigmax.scenarios.boxes.env import LIGHT_ANGLES, NUM_OBS, OBS, BoxesEnv
 
 Array = jax.Array
 
@@ -549,16 +549,12 @@ TRANSPORT_MODULES: dict[str, type[Policy]] = {ScriptedTransport.name: ScriptedTr
 
 
 def _module(env: MultiAgentEnv, arg: str, value: Any, table: dict[str, type[Policy]]) -> Policy:
-    """A module Policy from a Policy, a registered module name or a trained run directory."""
+    """A module Policy from a Policy or a registered module name (a trained run directory is
+    loaded into a Policy by :func:`stigmax.training.make_policy` before it gets here)."""
     if isinstance(value, Policy):
         return value
     if isinstance(value, str) and value in table:
         return table[value](env)
-    if isinstance(value, str):
-        from stigmax.train import is_run_dir, load_policy
-
-        if is_run_dir(value):
-            return load_policy(value, env)
     raise ValueError(
         f"boxes_fsm {arg} = {value!r} is not allowed; allowed: a Policy instance, one of "
         f"{', '.join(sorted(table))}, or the directory of a trained run"

@@ -415,6 +415,8 @@ def sample_cells(key: Array, mask: Array, num: int) -> Array:
 class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
     """Search, track and relay with decaying merged maps; see the module docstring."""
 
+    default_metric = "base_reward"
+
     env_id = "search-track-v0"
 
     def __init__(self, **overrides: Any):
@@ -763,7 +765,7 @@ class SearchTrackEnv(MultiAgentEnv[SearchTrackState, SearchTrackParams]):
         nest, radio links (every alive pair of nodes within ``comm_radius``) as lines, so a relay
         chain shows as a path of links from a target's neighbourhood to the base; the field shows
         the base's knowledge: searched cells (green) and targets (magenta)."""
-        from stigmax.render.scene import Scene
+        from stigmax.core.scene import Scene
 
         s = jax.device_get(state)
         p = self._params(params)

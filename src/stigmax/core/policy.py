@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from stigmax.core.env import MultiAgentEnv
+from stigmax.core.registry import load_scenarios
 
 Array = jax.Array
 
@@ -45,6 +46,11 @@ class Policy(abc.ABC):
     def act(self, key: Array, obs: Array, carry: Any) -> tuple[Array, Any]:
         """Actions for every agent, ``(N, *action_shape)``, and the next carry."""
 
+    def act_raw(self, key: Array, obs: Array, carry: Any) -> tuple[Array, Any]:
+        """The actions before the env's conversion, for a composite whose module was trained in
+        another action mode (a learned head's sub-actions); a scripted policy's are :meth:`act`'s."""
+        return self.act(key, obs, carry)
+
 
 class RandomPolicy(Policy):
     """Uniform random actions from the env's action space: the floor every controller must beat."""
@@ -59,37 +65,35 @@ _POLICIES: dict[str, Callable[..., Policy]] = {}
 
 
 def register_policy(name: str, factory: Callable[..., Policy]) -> None:
-    """Makes ``make_policy(name, env)`` build ``factory(env, **kwargs)``."""
+    """Makes ``make_policy(name, env)`` build ``factory(env, **kwargs)``.
+
+    Raises:
+        ValueError: if ``name`` is already registered to another factory.
+    """
+    old = _POLICIES.get(name)
+    if old is not None and old is not factory:
+        raise ValueError(f"policy name {name!r} is already registered to {old!r}")
     _POLICIES[name] = factory
 
 
 def make_policy(name: str, env: MultiAgentEnv, **kwargs: Any) -> Policy:
-    """Builds a registered scripted policy for ``env``, or loads a trained one from a run directory.
+    """Builds the registered policy ``name`` (``random``, ``rules``, ``boxes_fsm`` …) for ``env``.
 
-    ``name`` is a registered name (``rules``, ``random``) or the path of a ``stigmax train`` run, whose
-    latest checkpoint is loaded (:func:`stigmax.train.load_policy`).
+    A trained run directory is turned into a policy one layer up, by
+    :func:`stigmax.training.make_policy`, which accepts registered names too.
 
     Raises:
         ValueError: for an unknown name or a policy that does not support this scenario.
     """
-    # Importing the modules fills the table; kept lazy so `import stigmax` stays light.
-    from stigmax.policies import boxes, flocking, foraging, search_track, urban  # noqa: F401
-    from stigmax.train import is_run_dir, load_policy
-
-    if name not in _POLICIES and is_run_dir(name):
-        return load_policy(name, env, **kwargs)
+    load_scenarios()
     if name not in _POLICIES:
-        raise ValueError(
-            f"unknown policy {name!r}; available: {', '.join(sorted(_POLICIES))}, or the "
-            f"directory of a trained run"
-        )
+        raise ValueError(f"unknown policy {name!r}; available: {', '.join(sorted(_POLICIES))}")
     return _POLICIES[name](env, **kwargs)
 
 
 def list_policies() -> list[str]:
-    """Names accepted by :func:`make_policy`."""
-    from stigmax.policies import boxes, flocking, foraging, search_track, urban  # noqa: F401
-
+    """Names accepted by :func:`make_policy`: every scenario's baselines, once they are loaded."""
+    load_scenarios()
     return sorted(_POLICIES)
 
 

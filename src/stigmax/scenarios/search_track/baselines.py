@@ -48,7 +48,7 @@ and the drone advances it when it stands on the waypoint, so the sweep position 
 the drone's own cell plus its carry. Nothing is communicated: the coordination is the fixed strip
 assignment, which a lost drone leaves unswept.
 
-``random`` (:class:`~stigmax.policies.base.RandomPolicy`) works for this env as for any other.
+``random`` (:class:`~stigmax.core.policy.RandomPolicy`) works for this env as for any other.
 """
 
 from __future__ import annotations
@@ -61,8 +61,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
-from stigmax.policies.base import Policy, register_policy
-from stigmax.scenarios.search_track import (
+from stigmax.core.policy import Policy, register_policy
+from stigmax.scenarios.search_track.env import (
     ALLIES,
     MOVES,
     SEARCHED_TARGETS,

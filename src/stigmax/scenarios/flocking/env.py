@@ -514,6 +514,8 @@ def leader_avoidance(
 class FlockingEnv(MultiAgentEnv[FlockingState, FlockingParams]):
     """Learned flocking around a leader; see the module docstring for the full specification."""
 
+    default_metric = "cumulative_reward"
+
     env_id = "flocking-v0"
 
     def __init__(self, **overrides: Any):
@@ -1046,7 +1048,7 @@ class FlockingEnv(MultiAgentEnv[FlockingState, FlockingParams]):
     def render_scene(self, state: FlockingState, params: FlockingParams | None = None) -> Any:
         """Followers blue, the leader orange (drawn as the last, 'loaded' agent), its waypoint as an
         item; headings show the direction of motion."""
-        from stigmax.render.scene import Scene
+        from stigmax.core.scene import Scene
 
         s = jax.device_get(state)
         size = self.config.arena_size

@@ -16,8 +16,8 @@ import jax
 import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
-from stigmax.policies.base import Policy
-from stigmax.rollout import make_evaluate
+from stigmax.core.policy import Policy
+from stigmax.evaluation.rollout import make_evaluate
 
 
 def evaluate_entries(
