@@ -327,7 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0)
     p.set_defaults(func=cmd_view)
 
-    p = sub.add_parser("train", help="train a swarm policy (recurrent MAPPO) from a YAML config")
+    p = sub.add_parser(
+        "train",
+        help="train a swarm policy (any registered algorithm: mappo, sac, ddpg) from a YAML config",
+    )
     p.add_argument("config", nargs="?", help="train config, e.g. configs/train/foraging.yaml")
     p.add_argument(
         "--set", action="append", metavar="SECTION.KEY=VALUE", help="override (repeatable)"

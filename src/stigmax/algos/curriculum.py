@@ -1,28 +1,8 @@
-"""Curricula: stages of environment params, promoted by a metric over a window or by a step budget.
+"""Curricula: stages of env params promoted by a metric over a window or by a step budget.
 
-A stage is a set of *traced* env param overrides (``num_active_agents``, obstacle counts, food
-distance...), so every stage runs in the same compiled program: the trainer stacks the stages' params
-along a leading axis and indexes them by the current stage inside ``jit``. Promotion is decided inside the
-jitted update too, which keeps ``train(key)`` one pure function that ``vmap`` s over seeds and resumes
-exactly from a checkpoint (the curriculum position is part of the train state).
-
-Promotion rules, per stage (the last stage never promotes):
-
-* ``metric`` / ``threshold``: the mean of ``metric`` over the last ``window`` finished episodes of this
-  stage reaches ``threshold`` (only once ``window`` episodes have finished in the stage);
-* ``budget``: the stage has run ``budget`` environment steps (0 = no budget). With both set, whichever
-  comes first promotes.
-
-Parameters and optimiser state carry over from stage to stage; the environments restart on promotion so
-that no episode mixes two stages.
-
-Phases. A stage may also change the *static* env config (``env_config``, e.g. ``num_agents``) and the
-number of parallel environments (``num_envs``). Consecutive stages with the same static settings form a
-*phase*, compiled once; :func:`split_phases` cuts a curriculum into phases and the runner
-(:func:`stigmax.training.train`) moves from one to the next when the phase's last stage promotes, carrying
-parameters, optimiser and normaliser state over. A single-agent phase is then a batch of one-agent
-arenas instead of one live agent among idle slots: the same compute gives every update
-``num_agents`` times more experience.
+Stages are traced param overrides stacked along a leading axis and indexed inside ``jit``, so the
+whole curriculum runs in one compiled program and resumes exactly; consecutive stages with the same
+static config form a *phase* (:func:`split_phases`), compiled once. Rules: ``docs/training.md``.
 """
 
 from __future__ import annotations

@@ -1,28 +1,9 @@
 """Multi-agent DDPG with shared parameters, for continuous (Box) action spaces.
 
-One deterministic tanh actor ``μ(s)``, shared by all agents, acts on each agent's own observation; one
-Q-function reads the agent's observation and action, or, with ``critic_input="global"``, the env's
-agent-specific global state as well (a centralised critic, as in :mod:`stigmax.algos.sac`). Every
-(environment, agent) pair is one stream of transitions into one replay buffer (parameter sharing).
-
-The algorithm is DDPG (Lillicrap et al. 2016, "Continuous control with deep reinforcement learning")
-with target actor and target critic:
-
-* critic: ``y = r + γ (1 − terminated) Q'(s', μ'(s'))``; loss ``½ mean (Q(s, a) − y)²``;
-* actor:  ``−mean Q(s, μ(s))`` with the critic just updated (the deterministic policy gradient);
-* targets: ``θ' ← τ θ + (1 − τ) θ'`` for actor and critic every ``target_update_every`` steps.
-
-Exploration. Collection acts with ``μ(s)`` plus noise on the Box scaled to ``[-1, 1]`` per dimension
-(``u = (a − center) / half``), clipped back into the Box: ``a = center + half · clip(u(μ(s)) + ε, −1,
-1)``. ``noise: gaussian`` draws ``ε ~ N(0, noise_std²)`` independently every step;
-``noise: ou`` runs an Ornstein-Uhlenbeck process per agent and action dimension, ``ε ← ε − θ ε + σ ξ``
-(``ξ ~ N(0, 1)``, time step 1, so consecutive draws correlate by ``1 − θ`` and the stationary std is
-``σ / √(2θ − θ²)``), restarted at 0 where an episode begins. The first ``learning_starts`` env steps act
-uniformly over the Box. Evaluation (:func:`ddpg_policy`, :meth:`DDPG.policy`) acts with ``μ(s)``.
-
-The replay buffer (final observations, terminations only, alive masks), the layout (``B = E·N`` rows),
-the update loop, the counters and checkpointing are :mod:`stigmax.algos.offpolicy`'s, shared with SAC;
-see :mod:`stigmax.algos.sac` for what goes into the buffer.
+A deterministic tanh actor shared by all agents, one Q critic (local or global input), target actor
+and critic with Polyak averaging (Lillicrap et al. 2016), Gaussian or Ornstein-Uhlenbeck exploration
+noise on the ``[-1, 1]``-scaled action (the OU state per agent, restarted with episodes), on the
+loop of :mod:`stigmax.algos.offpolicy`. Details: ``docs/training.md``.
 """
 
 from __future__ import annotations

@@ -1,58 +1,22 @@
 """Recurrent MAPPO (and IPPO) with a centralized critic: one jittable ``train(key)`` per configuration.
 
-One actor, shared by all agents, acts on each agent's local observation (MLP → GRU → policy head); a
-separate critic (MLP → GRU → value head) reads the env's agent-specific global state, which pools over
-the alive agents, so one critic serves any swarm size (``critic="local"`` gives IPPO: the critic reads
-the local observation). Both can be feed-forward (``recurrent=False``). Everything is built from
-:mod:`stigmax.algos.ppo_core` and :mod:`stigmax.nets`; the networks are injected (any flax modules with
-the :class:`stigmax.nets.Actor` / :class:`stigmax.nets.Critic` call convention, whose action
-distribution has ``sample``, ``log_prob``, ``entropy`` and ``mode``).
-
-Data layout. ``E`` environments × ``N`` agent slots are flattened to ``B = E·N`` sequences. A rollout
-of ``T`` steps is stored time-major ``(T, B, ...)``; training cuts each sequence into ``T / chunk_len``
-chunks that start from the hidden state stored during the rollout (:func:`ppo_core.chunk_sequences`).
-The flattening is env-major (row ``e·N + i`` is agent ``i`` of env ``e``), so each env's ``N`` rows are
-one contiguous swarm, as a graph encoder (``encoder='gcn'``) reads them; its minibatches are drawn as
-whole (chunk, env) swarms (:func:`swarm_minibatch_indices`).
+One shared actor acts on each agent's local observation (MLP or graph/conv encoder → GRU → head); a
+separate critic reads the env's agent-specific global state (``critic="local"``: IPPO). ``E`` envs ×
+``N`` agents are flattened env-major to ``B = E·N`` sequences, cut into chunks for recurrent BPTT.
+Layout, action heads and sharding are described in ``docs/training.md``.
 
 # Important: which done does what.
-# * The hidden state is reset by the *previous* step's ``info["episode_done"]`` (broadcast to the agents):
-#   ``resets[t]`` is True when ``obs[t]`` is an episode's first observation. The trainer keeps it as
-#   ``last_done`` between steps and rollouts (True at the very start).
-# * GAE's ``dones[t]`` is the step's own per-agent ``terminated`` (task end or the agent's loss): it zeroes
-#   the bootstrap. ``truncated[t]`` (the time limit, and not terminated) cuts the recursion but
-#   bootstraps from ``V(final_global_state[t])`` (or the final local observation for IPPO), the
-#   critic's value of the state before the auto-reset, with its hidden state carried on.
-# * Losses and advantage statistics count an entry only if the agent was alive *before* the step
-#   (``alive_of(state)``): dead agents and inactive slots change nothing.
-
-Action spaces. A Discrete or MultiDiscrete space gets a categorical head (actions stored ``(B, K)``
-int32); a Box space gets a diagonal Gaussian head (:class:`stigmax.nets.GaussianHead`, ``D = prod(shape)``
-dimensions, a learned state-independent log-std starting at ``log_std_init``; actions stored ``(B, D)``
-float32). The greedy policy acts with the Gaussian's mean, clipped to the bounds.
-
-# Important: Box actions are clipped on the way to the env only.
-# The rollout samples an unbounded ``a ~ N(mean, std)``, hands the env ``clip(a, low, high)`` and stores
-# ``a`` itself with ``log π(a)``; the loss evaluates ``log π_new(a)`` of that same unclipped sample. The
-# ratio ``π_new(a) / π_old(a)`` is then an exact density ratio of the distribution that was sampled.
-# Storing the clipped action instead would evaluate the Gaussian at a point it did not sample (for
-# every sample beyond a bound, the bound itself, where the density is unrelated to the probability mass
-# that was clipped onto it): a biased ratio that, e.g., keeps pushing the mean past a bound. The clip is
-# part of the env's dynamics as far as PPO is concerned. (tanh squashing with its change-of-variables
-# correction is the other consistent choice; it is not needed here.)
-
-Returns and metrics are per episode: ``return`` is the sum of rewards over agents and steps, the scale
-:func:`stigmax.evaluation.rollout.make_evaluate` reports; the critic learns per-agent returns.
-
-Devices. With ``shard=True`` the environment axis of everything batched (env states, observations,
-hidden states) is split across ``jax.devices()`` with :mod:`jax.sharding`; network params and optimiser
-state are replicated and XLA inserts the gradient all-reduce. The result matches the single-device run up
-to floating-point summation order.
+# * The hidden state is reset by the *previous* step's ``info["episode_done"]``: ``resets[t]`` is True
+#   when ``obs[t]`` is an episode's first observation.
+# * GAE's ``dones[t]`` is the step's own per-agent ``terminated``; ``truncated[t]`` cuts the recursion
+#   but bootstraps from ``V(final_global_state[t])`` (the state before the auto-reset).
+# * Losses count an entry only if the agent was alive *before* the step.
+# Box actions are clipped on the way to the env only: the rollout stores the unclipped Gaussian sample,
+# so the PPO ratio is an exact density ratio of what was sampled.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -66,6 +30,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stigmax.algos import curriculum as cur
 from stigmax.algos.base import register_algorithm
+from stigmax.algos.mappo_config import MAPPOConfig, make_config
+from stigmax.algos.mappo_networks import (
+    _is_graph,
+    action_dim,
+    action_nvec,
+    default_networks,
+    swarm_minibatch_indices,
+)
 from stigmax.algos.ppo_core import (
     LossInfo,
     RunningMoments,
@@ -79,121 +51,15 @@ from stigmax.algos.ppo_core import (
     normalize_advantages,
     ppo_losses,
 )
-from stigmax.core import params as P
 from stigmax.core.env import MultiAgentEnv, next_global_state
-from stigmax.core.spaces import Box, Discrete, MultiDiscrete
+from stigmax.core.spaces import Box
 from stigmax.nets import (
-    DEFAULT_CNN_CHANNELS,
-    ENCODERS,
-    LOG_STD_INIT,
-    LOG_STD_MAX,
-    LOG_STD_MIN,
-    Actor,
-    Critic,
     DiagGaussian,
 )
 from stigmax.policies.learned import env_actions
 
 Array = jax.Array
 PyTree = Any
-
-
-# ------------------------------------------------------------------------------------------ config
-@dataclasses.dataclass(frozen=True)
-class MAPPOConfig:
-    """Hyper-parameters. Defaults follow the MAPPO reference (``shared/MAPPO_NOTES.md``) except where a
-    field's doc says otherwise; every one is validated by :func:`make_config`."""
-
-    num_envs: int = P.param(32, lo=1, hi=1 << 16, doc="Parallel environments.")
-    rollout_len: int = P.param(
-        40, lo=1, hi=100_000, doc="Steps per environment per update (T); a multiple of chunk_len."
-    )
-    total_env_steps: int = P.param(
-        1_000_000, lo=1, hi=1 << 40, doc="Environment steps to train (summed over environments)."
-    )
-    epochs: int = P.param(5, lo=1, hi=100, doc="PPO epochs per update (reference: 5-15).")
-    num_minibatches: int = P.param(
-        1, lo=1, hi=4096, doc="Mini-batches per epoch; the reference uses 1 (one large batch)."
-    )
-    chunk_len: int = P.param(10, lo=1, hi=100_000, doc="BPTT chunk length (reference: 10).")
-    gamma: float = P.param(0.99, lo=0.0, hi=1.0, doc="Discount.")
-    gae_lambda: float = P.param(0.95, lo=0.0, hi=1.0, doc="GAE lambda.")
-    actor_lr: float = P.param(5e-4, lo=0.0, hi=1.0, doc="Actor Adam learning rate.")
-    critic_lr: float = P.param(5e-4, lo=0.0, hi=1.0, doc="Critic Adam learning rate.")
-    anneal_lr: bool = P.param(False, doc="Linearly anneal both learning rates to 0.")
-    adam_eps: float = P.param(1e-5, lo=0.0, hi=1.0, doc="Adam epsilon.")
-    max_grad_norm: float = P.param(10.0, lo=0.0, hi=1e6, doc="Global gradient-norm clip.")
-    clip_eps: float = P.param(0.2, lo=0.0, hi=1.0, doc="PPO ratio clip.")
-    value_clip: float = P.param(0.2, lo=0.0, hi=1e6, doc="Value clip around the old value.")
-    huber_delta: float = P.param(10.0, lo=0.0, hi=1e6, doc="Huber delta of the value loss.")
-    ent_coef: float = P.param(
-        0.01,
-        lo=0.0,
-        hi=10.0,
-        doc="Entropy bonus coefficient. For Box actions the (differential) entropy is "
-        "sum(log_std) + const, so the bonus pushes every log-std up by the same force; 0 is common.",
-    )
-    vf_coef: float = P.param(1.0, lo=0.0, hi=100.0, doc="Value loss coefficient.")
-    kl_coef: float = P.param(
-        0.0,
-        lo=0.0,
-        hi=100.0,
-        doc="Reverse-KL penalty KL(pi_new || pi_old) on the policy loss (search-track document: "
-        "0.01); 0 = plain clipped PPO.",
-    )
-    value_norm: bool = P.param(True, doc="Running value normalisation (debiased EMA).")
-    value_norm_decay: float = P.param(0.99999, lo=0.0, hi=1.0, doc="Value-norm EMA decay.")
-    hidden: int = P.param(64, lo=1, hi=4096, doc="MLP width and GRU state size.")
-    mlp_layers: int = P.param(2, lo=1, hi=16, doc="MLP blocks before the GRU.")
-    activation: str = P.param(
-        "relu", choices=("relu", "tanh", "elu", "gelu"), doc="MLP activation."
-    )
-    recurrent: bool = P.param(True, doc="GRU in actor and critic; False = feed-forward.")
-    layer_norm: bool = P.param(
-        True, doc="LayerNorms in the trunks (reference); off trains ~3x faster on CPU."
-    )
-    critic: str = P.param(
-        "centralized", choices=("centralized", "local"), doc="centralized = MAPPO, local = IPPO."
-    )
-    encoder: str = P.param(
-        "mlp",
-        choices=ENCODERS,
-        doc="Trunk encoder of actor and critic: mlp, or cnn = three conv + max-pool + ReLU stages "
-        "then mlp_layers Dense blocks of width hidden (grid envs with obs_shape_chw / "
-        "state_shape_chw, e.g. search-track-v0), or gcn = mlp_layers message rounds over the "
-        "delivered communication graph (graph envs with graph_layout, e.g. urban-v0; the critic "
-        "uses it only when critic=local, else an MLP on the global state; minibatches keep whole "
-        "swarms).",
-    )
-    cnn_channels: str = P.param(
-        ",".join(str(c) for c in DEFAULT_CNN_CHANNELS),
-        doc="encoder=cnn only: output channels of each convolution stage, comma-separated (or a "
-        "list).",
-    )
-    log_std_init: float = P.param(
-        LOG_STD_INIT,
-        lo=LOG_STD_MIN,
-        hi=LOG_STD_MAX,
-        doc="Box actions only: initial log-std of the Gaussian policy (-0.5: std 0.61); the "
-        "learned log-std is clipped to the same range.",
-    )
-    shard: bool = P.param(True, doc="Split environments across all local devices.")
-
-
-def make_config(overrides: Mapping[str, Any] | None = None) -> MAPPOConfig:
-    """A validated :class:`MAPPOConfig`; unknown keys and bad values raise naming the field."""
-    overrides = dict(overrides or {})
-    if isinstance(overrides.get("cnn_channels"), (list, tuple)):
-        overrides["cnn_channels"] = ",".join(str(c) for c in overrides["cnn_channels"])
-    cfg = P.apply(MAPPOConfig(), overrides, "mappo")
-    channels = P.parse_widths(cfg.cnn_channels, "mappo", field="cnn_channels")
-    cfg = dataclasses.replace(cfg, cnn_channels=",".join(str(c) for c in channels))
-    if cfg.rollout_len % cfg.chunk_len != 0:
-        raise ValueError(
-            f"mappo: 'rollout_len' = {cfg.rollout_len} must be a multiple of 'chunk_len' = "
-            f"{cfg.chunk_len} (chunks never cross the rollout boundary)"
-        )
-    return cfg
 
 
 # ------------------------------------------------------------------------------------------ state
@@ -263,155 +129,6 @@ UPDATE_METRICS = (
     "promoted",
 )
 """The metrics of every update (plus ``episode/<metric>`` means, and ``action_std`` for Box actions)."""
-
-
-def action_nvec(env: MultiAgentEnv) -> tuple[int, ...]:
-    """The choices per sub-action of a (Multi)Discrete action space.
-
-    Raises:
-        ValueError: for any other space (a Box is handled by :func:`action_dim`).
-    """
-    space = env.action_space()
-    if isinstance(space, MultiDiscrete):
-        return tuple(int(n) for n in np.asarray(space.nvec).reshape(-1))
-    if isinstance(space, Discrete):
-        return (int(space.n),)
-    raise ValueError(
-        f"MAPPO needs a Discrete or MultiDiscrete action space; {env.env_id} has {space!r}"
-    )
-
-
-def action_dim(env: MultiAgentEnv) -> int | None:
-    """``prod(shape)`` of a Box action space (the Gaussian head's dimensions); None otherwise."""
-    space = env.action_space()
-    if isinstance(space, Box):
-        return int(np.prod(space.shape, dtype=np.int64))
-    return None
-
-
-def _check_action_space(env: MultiAgentEnv) -> None:
-    space = env.action_space()
-    if not isinstance(space, Box | Discrete | MultiDiscrete):
-        raise ValueError(
-            f"MAPPO needs a Discrete, MultiDiscrete or Box action space; {env.env_id} has {space!r}"
-        )
-
-
-def default_networks(env: MultiAgentEnv, config: MAPPOConfig) -> tuple[nn.Module, nn.Module]:
-    """The reference networks: MLP → GRU → head for actor and critic (feed-forward if configured).
-
-    With ``encoder='cnn'`` the MLP becomes a :class:`stigmax.nets.ConvEncoder`: the actor's over
-    ``env.obs_shape_chw``, the critic's over ``env.state_shape_chw`` (centralized) or
-    ``env.obs_shape_chw`` (local, IPPO). With ``encoder='gcn'`` the actor is a
-    :class:`stigmax.nets.GraphEncoder` over ``env.graph_layout``; so is the critic when
-    ``critic='local'`` (it reads the observations), while a centralized critic keeps the MLP on the
-    global state, which has no graph layout.
-
-    The actor's head follows the env's action space: categorical for (Multi)Discrete, a diagonal
-    Gaussian (initial log-std ``config.log_std_init``) for Box.
-    """
-    _check_action_space(env)
-    kwargs: dict[str, Any] = dict(
-        hidden=config.hidden,
-        mlp_layers=config.mlp_layers,
-        activation=config.activation,
-        recurrent=config.recurrent,
-        layer_norm=config.layer_norm,
-    )
-    actor_kwargs, critic_kwargs = dict(kwargs), dict(kwargs)
-    if config.encoder == "cnn":
-        channels = P.parse_widths(config.cnn_channels, "mappo", field="cnn_channels")
-        # A centralized critic reads the global state, whose grid has more channels than the obs.
-        critic_field = "obs_shape_chw" if config.critic == "local" else "state_shape_chw"
-        for target, field in ((actor_kwargs, "obs_shape_chw"), (critic_kwargs, critic_field)):
-            target.update(encoder="cnn", obs_shape=_grid_shape(env, field), cnn_channels=channels)
-    elif config.encoder == "gcn":
-        layout = _graph_layout(env)
-        targets = (actor_kwargs, critic_kwargs) if config.critic == "local" else (actor_kwargs,)
-        for target in targets:
-            target.update(encoder="gcn", graph_layout=layout)
-    elif config.encoder != "mlp":
-        raise ValueError(f"mappo: 'encoder' = {config.encoder!r}; allowed: {', '.join(ENCODERS)}")
-    dim = action_dim(env)
-    if dim is not None:
-        actor = Actor(continuous_dim=dim, log_std_init=config.log_std_init, **actor_kwargs)
-    else:
-        actor = Actor(num_actions=action_nvec(env), **actor_kwargs)
-    return actor, Critic(**critic_kwargs)
-
-
-def _grid_shape(env: MultiAgentEnv, field: str) -> tuple[int, int, int]:
-    """``env.<field>`` as ``(C, H, W)``, what ``encoder='cnn'`` reshapes the flat input to.
-
-    Raises:
-        ValueError: naming the field and the env when the env has no such grid layout.
-    """
-    shape = env.obs_shape_chw if field == "obs_shape_chw" else env.state_shape_chw
-    if shape is None or len(tuple(shape)) != 3:
-        raise ValueError(
-            f"mappo: encoder 'cnn' needs env.{field} = (C, H, W), the grid layout of its flat "
-            f"inputs; {env.env_id} has {field} = {shape!r} "
-            f"(use encoder 'mlp' for this env)"
-        )
-    return tuple(int(s) for s in shape)  # type: ignore[return-value]
-
-
-def _graph_layout(env: MultiAgentEnv) -> tuple[int, int, int]:
-    """``env.graph_layout`` as ``(local_dim, msg_dim, num_agents)``, what ``encoder='gcn'`` reads.
-
-    Raises:
-        ValueError: naming the env when it has no such layout, or one that does not match its
-            observation width or agent count.
-    """
-    name = env.env_id
-    layout = env.graph_layout
-    if layout is None or len(tuple(layout)) != 3:
-        raise ValueError(
-            f"mappo: encoder 'gcn' needs env.graph_layout = (local_dim, msg_dim, num_agents), the "
-            f"communication-graph layout of its observation rows; {name} has graph_layout = "
-            f"{layout!r} (use encoder 'mlp' for this env)"
-        )
-    local_dim, msg_dim, n = (int(s) for s in layout)
-    width = int(env.observation_space().shape[-1])
-    if n != env.num_agents or width != local_dim + msg_dim + 3 * n:
-        raise ValueError(
-            f"mappo: {name}.graph_layout = {tuple(layout)!r} does not match its {env.num_agents} "
-            f"agents and {width}-feature observations (local_dim + msg_dim + 3 * num_agents)"
-        )
-    return local_dim, msg_dim, n
-
-
-def swarm_minibatch_indices(
-    key: Array, num_columns: int, group: int, num_minibatches: int
-) -> Array:
-    """A random split of ``num_columns`` training-chunk columns into ``num_minibatches`` minibatches
-    ``(num_minibatches, num_columns // num_minibatches)`` that keeps blocks of ``group`` consecutive
-    columns whole and in order.
-
-    :func:`ppo_core.chunk_sequences` puts chunk ``c`` of sequence ``b`` at column ``c * B + b``
-    (``B = num_envs * num_agents``, env-major), so with ``group = num_agents`` each block is one
-    (chunk, env): a whole swarm, as a graph encoder needs. ``group = 1`` is the plain permutation
-    (the same indices as ``jax.random.permutation(key, num_columns)``).
-
-    Raises:
-        ValueError: if ``group`` does not divide ``num_columns`` or ``num_minibatches`` does not
-            divide the number of groups.
-    """
-    if num_columns % group:
-        raise ValueError(f"{num_columns} columns do not split into groups of {group}")
-    groups = num_columns // group
-    if groups % num_minibatches:
-        raise ValueError(
-            f"{groups} swarm groups (of {group} columns) do not split into {num_minibatches} "
-            f"minibatches"
-        )
-    perm = jax.random.permutation(key, groups)
-    idx = (perm[:, None] * group + jnp.arange(group)[None, :]).reshape(-1)
-    return idx.reshape((num_minibatches, num_columns // num_minibatches))
-
-
-def _is_graph(module: nn.Module) -> bool:
-    return getattr(module, "encoder", "mlp") == "gcn"
 
 
 # ------------------------------------------------------------------------------------------ trainer
@@ -867,3 +584,18 @@ def make_train(
 register_algorithm(
     "mappo", MAPPO, make_config, "recurrent MAPPO / IPPO (critic: global or local), PPO family"
 )
+
+__all__ = [
+    "MAPPO",
+    "UPDATE_METRICS",
+    "MAPPOConfig",
+    "RunnerState",
+    "TrainState",
+    "Transition",
+    "action_dim",
+    "action_nvec",
+    "default_networks",
+    "make_config",
+    "make_train",
+    "swarm_minibatch_indices",
+]

@@ -1,61 +1,14 @@
 """Multi-agent Soft Actor-Critic with shared parameters, for continuous (Box) action spaces.
 
-One tanh-squashed Gaussian actor, shared by all agents, acts on each agent's own observation
-(decentralised execution); twin Q-functions read the agent's observation and action, or, with
-``critic_input="global"``, the env's agent-specific global state, the agent's own observation and its
-action (a centralised critic, used in training only). Every (environment, agent) pair is one stream of
-transitions into one replay buffer, so a swarm of ``N`` agents in ``E`` environments adds ``E·N`` rows per
-step and one set of parameters learns from all of them (parameter sharing, as in the document's
-ML-Agents setup where every drone of a behaviour trains one policy).
-
-The algorithm is SAC with clipped double-Q targets, Polyak-averaged target critics and automatic
-temperature tuning (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications"):
-
-* critic:  ``y = r + γ (1 − terminated) (min_j Q'_j(s', a') − α log π(a'|s'))``, ``a' ~ π(·|s')``;
-  loss ``½ Σ_j mean (Q_j(s, a) − y)²``;
-* actor:   ``mean (α log π(ã|s) − min_j Q_j(s, ã))``, ``ã ~ π(·|s)`` reparameterised, with the critic
-  just updated;
-* temperature: ``−log α · mean (log π(ã|s) + H_target)``, so ``α`` shrinks while the policy's entropy
-  is above the target and grows while it is below; ``H_target = target_entropy_scale · action_dim``
-  (default ``−action_dim``);
-* targets: ``θ' ← τ θ + (1 − τ) θ'`` every ``target_update_every`` gradient steps.
+A tanh-squashed Gaussian actor shared by all agents, twin Q critics on the local observation or the
+global state (``critic_input``), Polyak targets and automatic temperature (Haarnoja et al. 2018), on
+the collection/replay loop of :mod:`stigmax.algos.offpolicy`. The losses, layout and costs are in
+``docs/training.md``.
 
 # Important: what goes into the buffer.
-# * ``next_obs`` is ``info["final_observation"]``, the observation *before* the env's auto-reset: on the
-#   step that ends an episode the env already returns the next episode's first observation, which
-#   belongs to another episode. For the centralised critic ``next_state`` is likewise
-#   ``info["final_global_state"]``.
-# * ``done`` is the agent's ``terminated`` only (task end or the agent's loss). A time-limit truncation
-#   is not terminal: its target bootstraps from the final observation.
-# * ``mask`` is whether the agent was alive *before* the step. Dead agents and inactive slots still
-#   occupy rows (every insert has the fixed shape ``E·N``), but every loss and statistic is a mean over
-#   masked rows only, so they change nothing.
-
-Layout. ``E`` environments × ``N`` agent slots are flattened to ``B = E·N`` rows, env-major. One
-*update* (the unit of ``run``, of the ``update`` counter and of the runner's logging) is one step of all
-``E`` environments, its ``B`` rows inserted into the buffer, then ``updates_per_step`` gradient steps on
-uniformly sampled batches (none before ``learning_starts`` env steps; actions are uniform over the Box
-until then). ``env_steps`` counts environment steps summed over environments, as in
-:mod:`stigmax.algos.mappo`. Everything, the buffer included, lives in one :class:`TrainState` pytree and
-runs under ``jit``/``lax.scan``, so a checkpoint of it resumes training exactly.
-
-Returns and metrics are per episode: ``episode/return`` is the sum of rewards over agents and steps (the
-scale :func:`stigmax.evaluation.rollout.make_evaluate` reports); the critics learn per-agent returns.
-
-The actor keeps the call convention of :class:`stigmax.nets.Actor` (``step(carry, obs, reset) -> (carry,
-dist)`` with an empty ``(B, 0)`` carry, a distribution with ``sample`` and ``mode``), so
-:class:`stigmax.policies.learned.LearnedPolicy` runs a trained SAC actor unchanged (:meth:`SAC.policy`,
-:func:`sac_policy`).
-
-Cost and limits. The replay ratio is ``updates_per_step · batch_size / (E·N)`` samples per stored row;
-the document's ``agent_steps_per_update`` 10 with batch 256 gives 25.6, i.e. ``E·N / 10`` sequential
-gradient steps per env step (102 for 64 arenas of 16 drones): set ``updates_per_step`` to trade sample
-efficiency for wall time. The buffer is part of the train state, so checkpoints hold it (about
-``buffer_size · (2·F + A + 3) · 4`` bytes, plus ``2·G`` per row for a global critic). Not provided:
-multi-device sharding, recurrent actors and running observation normalisation.
-
-The replay buffer, the critics' networks, Polyak averaging and the collection/update loop are
-:mod:`stigmax.algos.offpolicy`'s, shared with :mod:`stigmax.algos.ddpg` (re-exported here).
+# * ``next_obs`` is ``info["final_observation"]`` (before the auto-reset); ``next_state`` likewise.
+# * ``done`` is the agent's ``terminated`` only: a time-limit truncation bootstraps.
+# * ``mask`` is whether the agent was alive *before* the step; losses are means over masked rows.
 """
 
 from __future__ import annotations

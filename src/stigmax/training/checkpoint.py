@@ -1,33 +1,9 @@
 """Checkpoint store of the training runner, on top of orbax-checkpoint.
 
-A :class:`Checkpointer` owns one directory and keeps the newest ``max_to_keep`` training states in
-it, each under the trainer's update counter::
-
-    <directory>/<step>/
-        state/               the pytree (orbax StandardSave: OCDBT/TensorStore arrays)
-        meta/                the caller's JSON metadata (config, metrics, wall time, ...)
-        layout/              JSON list of (leaf path, shape, dtype), written by this module
-        _CHECKPOINT_METADATA orbax's step metadata
-        commit_success.txt   orbax's commit marker, written just before the final rename
-
-Saves are synchronous and atomic: orbax writes ``<step>.orbax-checkpoint-tmp`` and renames it to
-``<step>`` only once every item is on disk, so a crash mid-save leaves the previous checkpoints
-readable. Only step directories that carry the commit marker (and both items) count as
-checkpoints; leftovers of an interrupted save or foreign folders are ignored (and reported in the
-error messages), never deleted: a second process (an evaluator) may be reading the directory, and
-data this module did not write is not its to remove. A leftover ``<step>.orbax-checkpoint-tmp`` is
-replaced by orbax when that step is saved again.
-
-The layout item exists because orbax restores *into* the template: it silently casts to the
-template's dtypes, and its shape errors do not say which leaf they are about. Checking
-the template against the stored layout first gives one precise error instead of a silently wrong
-restore (a bfloat16 template would otherwise quietly truncate float32 parameters).
-
-Zero-size arrays (a feed-forward trainer's empty ``(B, 0)`` hidden states) are stored as one-element
-placeholders and restored as zeros of the template's shape: orbax refuses to write arrays without
-elements, and an array without elements holds no data to lose.
-
-One writer per directory is assumed: orbax tracks the steps it prunes in memory.
+A :class:`Checkpointer` keeps the newest ``max_to_keep`` train states of one directory under their
+update counter, saved atomically, and restores against a template after checking each leaf's shape
+and dtype against the stored layout (orbax would cast silently). The on-disk layout and the rules
+for leftovers are in ``docs/training.md``.
 """
 
 from __future__ import annotations

@@ -73,6 +73,41 @@ def _check_no_resume_overrides(overrides: Mapping[str, Any]) -> None:
         )
 
 
+def _open_run(
+    config: str | Path | Mapping[str, Any] | None,
+    overrides: Mapping[str, Any] | None,
+    out: str | Path | None,
+    resume: str | Path | None,
+) -> tuple[Setup, Path]:
+    """The validated setup and the run directory: a resumed run's own, or a new one with its
+    resolved ``config.yaml`` written (refusing a directory that already holds a run)."""
+    from stigmax.fileio import atomic_write_text
+
+    overrides = dict(overrides or {})
+    if resume is not None:
+        if config is not None:
+            raise ValueError("give either a config or --resume RUN, not both")
+        _check_no_resume_overrides(overrides)
+        run_dir = Path(resume)
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise ValueError(f"--resume {run_dir}: no {CONFIG_FILE} there; not a stigmax run")
+        raw = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
+        return build(apply_overrides(raw, overrides)), run_dir
+    raw = (
+        apply_overrides({**default_config(), **config}, overrides)
+        if isinstance(config, Mapping)
+        else load_config(config, overrides)
+    )
+    setup = build(raw)
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = Path(out) if out is not None else Path("runs") / f"{setup.config['env']}-{stamp}"
+    if (run_dir / CONFIG_FILE).exists():
+        raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or a new --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / CONFIG_FILE, yaml.safe_dump(setup.config, sort_keys=False))
+    return setup, run_dir
+
+
 def train(
     config: str | Path | Mapping[str, Any] | None = None,
     overrides: Mapping[str, Any] | None = None,
@@ -94,39 +129,11 @@ def train(
         ValueError: bad config, or an ``out`` that already holds a run.
         stigmax.training.runlog.NonFiniteError: a loss or parameter became NaN/inf (nothing is checkpointed).
     """
-    from stigmax.fileio import atomic_write_text
     from stigmax.training.checkpoint import Checkpointer
     from stigmax.training.runlog import MetricsLog, Progress, TensorBoardLog, check_finite
 
-    overrides = dict(overrides or {})
-    if resume is not None:
-        if config is not None:
-            raise ValueError("give either a config or --resume RUN, not both")
-        _check_no_resume_overrides(overrides)
-        run_dir = Path(resume)
-        if not (run_dir / CONFIG_FILE).is_file():
-            raise ValueError(f"--resume {run_dir}: no {CONFIG_FILE} there; not a stigmax run")
-        raw = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
-        raw = apply_overrides(raw, overrides)
-    else:
-        raw = (
-            apply_overrides({**default_config(), **config}, overrides)
-            if isinstance(config, Mapping)
-            else load_config(config, overrides)
-        )
-        run_dir = None
-    setup = build(raw)
+    setup, run_dir = _open_run(config, overrides, out, resume)
     trainer, rc = setup.trainer, setup.run
-    if run_dir is None:
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        run_dir = Path(out) if out is not None else Path("runs") / f"{setup.config['env']}-{stamp}"
-        if (run_dir / CONFIG_FILE).exists():
-            raise ValueError(
-                f"{run_dir} already holds a run; use --resume {run_dir} or a new --out"
-            )
-        run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(run_dir / CONFIG_FILE, yaml.safe_dump(setup.config, sort_keys=False))
-
     evaluate = make_policy_evaluator(setup, rc.eval_episodes, rc.eval_deterministic)
     lead = setup.env.default_metric  # shown beside the return on the progress bar
     chunk = rc.log_every
