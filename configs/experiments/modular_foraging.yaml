@@ -3,7 +3,7 @@
 # together), a nest of radius 0.2 m. A finite-state machine per robot (Searching -> Gripping ->
 # Waiting -> Transporting -> Release -> Searching) hands the wheels to a searching module while it
 # looks for light and to a transporting module while it carries; gripping, waiting and release
-# are scripted (stigmax.policies.boxes.BoxesFSM).
+# are scripted (stigmax.scenarios.boxes.baselines.BoxesFSM).
 #
 # MODULES. Searching: PPO (trained on the search sub-task with eq. 1-2), PSO (eq. 8-9, the swarm
 # sharing its best light reading) or a scripted light-seeker. Transporting: PPO (trained on the

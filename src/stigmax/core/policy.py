@@ -31,6 +31,11 @@ class Policy(abc.ABC):
     name: str = "policy"
 
     def __init__(self, env: MultiAgentEnv):
+        if not isinstance(env, MultiAgentEnv):
+            raise TypeError(
+                f"{type(self).__name__} is built for a stigmax env (stigmax.make(...)), got "
+                f"{type(env).__name__} {env!r}"
+            )
         self.env = env
 
     def init_carry(self, num_agents: int) -> Any:

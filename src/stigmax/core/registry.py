@@ -96,6 +96,8 @@ def list_envs() -> list[str]:
 
 def spec(env_id: str) -> EnvSpec:
     """The registry entry of ``env_id``; raises ``ValueError`` listing the known ids."""
+    if not isinstance(env_id, str):
+        raise TypeError(f"env id must be a string such as 'foraging-v0', got {env_id!r}")
     load_scenarios()
     if env_id not in _REGISTRY:
         raise ValueError(f"unknown env id {env_id!r}; registered: {', '.join(sorted(_REGISTRY))}")
