@@ -9,6 +9,7 @@ traced, light XLA optimisation: compiles dominate on CPU) serve every test; the 
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import jax
@@ -527,3 +528,9 @@ def test_render_scene_draws_the_radio_links_of_a_relay_chain(base_state) -> None
         alive=[False, True, True],
     )
     assert len(ENV.render_scene(dead, params).links) == 0
+
+
+def test_the_class_docstring_example_runs() -> None:
+    """The spec's runnable example (the last part of SearchTrackEnv's docstring) runs as written."""
+    code = inspect.getdoc(S.SearchTrackEnv).split("```python\n")[1].split("```")[0]
+    exec(code, {})

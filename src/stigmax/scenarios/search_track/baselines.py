@@ -1,54 +1,8 @@
 """Scripted baselines for ``search-track-v0``: a greedy explorer-tracker and a coordinated sweep.
 
-Both read only each drone's own observation, the flattened ``(C, H, W)`` maps of
-:mod:`stigmax.scenarios.search_track` (channel 0 searched_targets, 1 targets, 3 allies, 4 self_base),
-plus what a drone knows by construction: the grid size, the base cell ``(g // 2, g // 2)``, the
-swarm's slot count and its own slot index (its row in the observation batch). So each could run on
-a drone, and the learned policies of issue 7 have a floor that uses the same information.
-
-Own cell
-    Channel 4 holds two ones, the drone's cell and the base's. The drone's cell is the one-hot cell
-    that is not the base; when none is left it stands on the base. (A dead drone observes zeros and
-    is placed on the base too; the env ignores its action.)
-
-:class:`GreedySearchPolicy` (``search_greedy``, the issue's "head for the least recently searched
-cell"), per drone and step:
-
-1. **Track** — take the freshest detected target cell (largest channel-1 value; ties: nearest,
-   then lowest flat index). Go to it when its value is above ``track_threshold`` (default
-   ``exp(−5 / 50)``: seen within about the last five steps at the env's default τ), it lies within
-   ``track_radius`` (default twice the target sensor's reach) and no freshly seen ally is strictly
-   nearer to it: one drone per target, the others keep exploring. Standing on a target keeps its
-   detection fresh at every node in range, which is what eq. 1 pays.
-2. **Explore** — otherwise go to the least recently searched cell: the smallest channel-0 value
-   (with ``tolerance``: cells within it of the minimum tie), ties broken by distance, then by the
-   lowest flat index (row-major from ``(0, 0)``), a fixed order so that runs are reproducible. With
-   ``partition`` (default) only the cells of the drone's own Voronoi region count: cells no freshly
-   seen ally (channel-3 value ≥ ``ally_fresh``, i.e. seen this step directly or over one hop) is
-   strictly nearer to. Without it, drones that share a merged map head for the same frontier.
-
-Distances are step counts: Manhattan with the 4 moves, Chebyshev with ``diagonal_moves``. A step
-goes one cell toward the goal; with 4 moves along the axis of the larger difference (x on ties).
-
-:class:`SweepPolicy` (``search_sweep``, a coordinated lawnmower):
-
-The grid is split into N vertical strips of (nearly) equal width, strip i for slot i. Each drone
-sweeps its strip boustrophedon along horizontal rows ``spacing`` apart. The first and last rows and
-the row ends sit ``margin`` cells inside the grid and the strip edges (less where the strip is
-narrower), default ``m = floor(r / √2)``, so that the sensor disc of radius r reaches a corner
-diagonally; the default spacing ``2·floor(√(r² − m²)) + 1`` is the widest for which every cell
-between two rows, out to the strip edge ``m`` columns beyond a row end, lies within r of one of
-them. For the env's default r = 3: m = 2, spacing 5 (about twice the sensor radius): a wider
-spacing, e.g. ``floor(2r)`` = 6, leaves holes at the strip edges, because the discs are Euclidean.
-The path's waypoints are, for rows ``y_0 < y_1 < …``:
-``(left, y_0), (right, y_0), (right, y_1), (left, y_1), (left, y_2), …``; after the last one the
-drone walks them back in reverse, and so on (ping-pong). The carry is one int32 per drone, the
-number of waypoints reached; ``init_carry`` is zeros. The current waypoint follows from the carry,
-and the drone advances it when it stands on the waypoint, so the sweep position is derivable from
-the drone's own cell plus its carry. Nothing is communicated: the coordination is the fixed strip
-assignment, which a lost drone leaves unswept.
-
-``random`` (:class:`~stigmax.core.policy.RandomPolicy`) works for this env as for any other.
+Both read only each drone's own observation plus what a drone knows by construction (grid size,
+base cell, slot count, its own slot index). Their rules: ``docs/scenarios/search_track.md``.
+``random`` (:class:`~stigmax.core.policy.RandomPolicy`) works here as for any env.
 """
 
 from __future__ import annotations
@@ -62,14 +16,8 @@ import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
 from stigmax.core.policy import Policy, register_policy
-from stigmax.scenarios.search_track.env import (
-    ALLIES,
-    MOVES,
-    SEARCHED_TARGETS,
-    SELF_BASE,
-    TARGETS,
-    SearchTrackEnv,
-)
+from stigmax.scenarios.search_track.env import SearchTrackEnv
+from stigmax.scenarios.search_track.types import ALLIES, MOVES, SEARCHED_TARGETS, SELF_BASE, TARGETS
 
 Array = jax.Array
 
@@ -158,7 +106,15 @@ class _SearchPolicy(Policy):
 
 
 class GreedySearchPolicy(_SearchPolicy):
-    """Track a fresh nearby target, else head for the least recently searched cell (module doc)."""
+    """``search_greedy``: track a fresh nearby target, else explore the least recently searched cell.
+
+    Track the freshest detected target cell when its channel-1 value exceeds ``track_threshold``
+    (default ``exp(−5 / map_decay_tau)``), it lies within ``track_radius`` (default twice the
+    target sensor's reach) and no freshly seen ally (channel 3 ≥ ``ally_fresh``) is strictly
+    nearer to it; otherwise head for the smallest channel-0 value (ties within ``tolerance``, then
+    nearest, then lowest flat index), with ``partition`` only in the drone's own Voronoi region.
+    Distances are Manhattan (Chebyshev with ``diagonal_moves``).
+    """
 
     name = "search_greedy"
 
@@ -266,7 +222,12 @@ def ping_pong(count: Array, length: int) -> Array:
 
 
 class SweepPolicy(_SearchPolicy):
-    """Each slot sweeps its own vertical strip boustrophedon (module docstring)."""
+    """``search_sweep``: slot i sweeps vertical strip i of N boustrophedon, ping-pong.
+
+    Rows ``spacing`` apart (default ``2·floor(√(r² − m²)) + 1``), ``margin`` ``m`` inside the
+    grid and strip edges (default ``floor(r / √2)``), r the target sensor radius; the carry is the
+    number of waypoints reached per drone. Nothing is communicated.
+    """
 
     name = "search_sweep"
 
