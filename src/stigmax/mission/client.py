@@ -1,24 +1,8 @@
 """A small asyncio robot client of Mission Control, for tests, simulated robots and real robots.
 
-What it guarantees a robot program:
-
-* **Deposits are never lost by the link.** :meth:`RobotClient.deposit` keeps every deposit until
-  its :class:`~stigmax.mission.messages.Ack` arrives and resends the un-acked ones, with their
-  original ``seq``, after every reconnect; the server stores one copy per ``(robot_id, seq)``,
-  so a deposit that was logged but whose ack was lost is acked again, not applied twice.
-* **Sequence numbers never repeat**, also across reboots: the counter starts from the wall clock
-  in microseconds (``seq_start`` overrides it), as the protocol asks.
-* **It reconnects by itself** after a dropped link, with exponential backoff; telemetry sent
-  while disconnected is dropped (it is a live signal, the next sample replaces it), deposits
-  wait. A refused hello (wrong token) is final: no retry storm, :attr:`RobotClient.failure` says
-  why.
-* A newer connection with the same robot id replaces this one (close code
-  :data:`REPLACED_CLOSE_CODE`); the replaced client stops instead of fighting back.
-* :attr:`RobotClient.latest_patch` is the newest patch; older ones are not queued.
-
-The client does not enforce the server's limits beyond finiteness and the arena bounds learned
-from the welcome: the server's :class:`~stigmax.mission.messages.Error` replies (kept in
-:attr:`RobotClient.errors`) say what it refused.
+It keeps every deposit until acked and resends it after a reconnect, never repeats a sequence
+number, reconnects by itself and stands down when a newer connection replaces it; see "The
+robot client" in docs/mission.md.
 """
 
 from __future__ import annotations

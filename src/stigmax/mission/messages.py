@@ -1,79 +1,8 @@
 """Wire messages of Mission Control: the schema, the strict decoder and the rate limiter.
 
-Every message is one JSON object (one WebSocket text or binary frame, UTF-8) whose ``"type"`` key
-names the message; every other key is a field below. Unknown keys, missing keys, wrong JSON types,
-``NaN``/``inf`` (also spelled as overflowing literals such as ``1e999``) and out-of-range values
-are refused: a robot with a bug should learn about it from an :class:`Error` naming the field,
-not corrupt the shared field silently. Integers are accepted where a float is expected; floats
-are never accepted for integers, and booleans are never accepted for numbers.
-
-Coordinates: the arena is the square ``[0, arena_size]²`` in metres, x to the right, y up
-("arena frame"); headings are radians counter-clockwise from +x. The pheromone grid has
-``grid_size × grid_size`` cells of side ``arena_size / grid_size``; cell ``(row, col)`` covers
-``y ∈ [row·c, (row+1)·c)``, ``x ∈ [col·c, (col+1)·c)``.
-
-Robot → server
---------------
-``hello`` — :class:`Hello` ``{robot_id, token, protocol}``
-    The first frame of every connection. ``robot_id``: 1..``max_id_len`` characters from
-    ``[A-Za-z0-9_.:-]``; ``token``: the per-robot secret, 1..``max_token_len`` characters;
-    ``protocol``: the protocol version the robot speaks (:data:`PROTOCOL_VERSION`). The server
-    checks the token, logs a ``connect`` event and answers :class:`Welcome`, or
-    :class:`Error` (``unauthenticated`` / ``unsupported_protocol``) and closes. Any other message
-    before a successful ``hello`` is answered with ``unauthenticated``.
-``telemetry`` — :class:`Telemetry` ``{seq, t, x, y, heading, carrying, v, omega}``
-    The robot's state, typically at 5-20 Hz. ``seq``: the robot's message counter (int,
-    0..2⁶³-1); ``t``: the robot's own clock in s (finite, ≥ 0; only used to order and time the
-    robot's own samples, never compared with the server clock); ``x``, ``y``: position in m,
-    in ``[0, arena_size]``; ``heading``: rad, any finite angle, normalised by the decoder to
-    ``[-π, π]``; ``carrying``: whether it holds an item; ``v``: forward speed in m/s,
-    ``|v| ≤ max_speed``; ``omega``: turn rate in rad/s, ``|omega| ≤ max_turn_rate``. The server
-    records it (batched, see :mod:`stigmax.mission.store`) and answers with the robot's
-    :class:`Patch` at the next field tick.
-``deposit`` — :class:`Deposit` ``{seq, x, y, amount}``
-    Lay pheromone at ``(x, y)`` (m, inside the arena). ``amount``: ``0 < amount ≤ max_deposit``
-    (field units). The server writes it durably to the deposit log, applies it to the field at
-    the next tick and then answers :class:`Ack` with the same ``seq``. A robot resends an
-    un-acked deposit with the *same* ``seq`` (after a reconnect, say); the store keeps one copy
-    per ``(robot_id, seq)``, so resending is safe and the second copy is acked without being
-    applied twice. Hence a robot's deposit seqs must never repeat within a mission: a robot that
-    reboots continues its counter (or starts it from, say, its boot time in ms), never from 0.
-``patch_request`` — :class:`PatchRequest` ``{seq}``
-    Optional: ask for a :class:`Patch` now instead of waiting for the next telemetry answer.
-``bye`` — :class:`Bye` ``{}``
-    Orderly disconnect; the server logs a ``disconnect`` event and closes the socket.
-
-Server → robot
---------------
-``welcome`` — :class:`Welcome` ``{robot_id, arena_size, grid_size, patch_radius, tick_hz,
-neighbour_radius}``
-    Accepts a ``hello``; tells the robot the geometry it needs to read patches: arena side in m,
-    cells per side, the patch radius in cells, the field's tick rate in Hz, and the range in m
-    of the neighbour count its patches carry (so a robot can check they match its policy's).
-``ack`` — :class:`Ack` ``{seq}``
-    A deposit is acknowledged only once it is durable (committed with ``synchronous=FULL``):
-    an acked deposit survives a server crash. Until then the robot keeps it for resending.
-``patch`` — :class:`Patch` ``{tick, x0, y0, size, values, neighbours, nearest}``
-    The square of ``size × size`` cells (``size = 2·patch_radius + 1``) centred on the robot's
-    cell, at field tick ``tick``. ``x0``/``y0`` are the column/row of the first cell and may be
-    negative (or the patch may extend past the grid) near a wall; such cells read ``0.0``.
-    ``values`` is row-major: ``values[r·size + k]`` is cell ``(y0 + r, x0 + k)``.
-    ``neighbours`` counts the other connected robots within the server's ``neighbour_radius``
-    (m) of the robot's reported position and ``nearest`` is the distance to the closest of them
-    (``null`` when none): the neighbour features of the simulator's observation, which a robot
-    has no sensor for. Both come from the robots' latest telemetry.
-``error`` — :class:`Error` ``{code, message, field}``
-    A refused message. ``code`` is one of :data:`ERROR_CODES` (machine-readable, stable),
-    ``message`` is for humans (names the field, the value and what is allowed), ``field`` is the
-    offending key or ``null``. After ``too_large``, ``bad_json`` or ``unauthenticated`` the server
-    may close the connection; other errors refuse only the one message.
-
-Operator → server
------------------
-``control`` — :class:`Control` ``{action, token}``
-    Dashboard buttons: ``action`` ∈ ``"start" | "stop" | "reset"``; ``token`` is the operator
-    secret. The server logs a ``control`` event and starts/stops the field tick or resets the
-    field to zero.
+One JSON object per WebSocket frame, tagged by its ``"type"`` key; anything malformed or out of
+range is refused with a :class:`MessageError` naming the field. Every message, its fields, the
+coordinates and the error codes are described in "Wire protocol" of docs/mission.md.
 """
 
 from __future__ import annotations

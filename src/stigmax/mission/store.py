@@ -1,47 +1,9 @@
 """Durable store of a mission: the deposit log, telemetry, events and field snapshots.
 
-The promise: **nothing acknowledged is lost**. The server acks a deposit only after
-:meth:`MissionStore.log_deposit` returns, and that call returns only once the row is committed
-in SQLite with ``journal_mode=WAL`` and ``synchronous=FULL`` (the WAL is fsynced at every
-commit), so an acked deposit survives ``kill -9`` and power loss alike.
-
-What may be lost, by design:
-
-* **Telemetry** is committed in batches (every ``telemetry_batch`` rows or
-  ``telemetry_interval_s`` seconds, checked when telemetry arrives, and at every deposit, event,
-  :meth:`~MissionStore.flush` and :meth:`~MissionStore.close`): a crash may lose the last,
-  uncommitted batch. It is a log for replay and analysis, not state.
-* **Evaporation and diffusion** between the latest snapshot and the crash: the field is not
-  logged at every tick, only snapshotted now and then.
-
-Files (``<name>`` is ``path`` without its suffix)::
-
-    <name>.sqlite (+ -wal, -shm)   deposits, telemetry, events (see the schema below)
-    <name>.snapshots/snapshot-00000042.npz   the newest ``keep_snapshots`` (≥ 2) field snapshots
-
-Snapshots are written atomically: a temporary file in the snapshot directory, fsync,
-``os.replace`` onto the final name, fsync of the directory. Each holds the field, its tick, the
-id of the last deposit applied to it, and a SHA-256 of all three, so a truncated or corrupted
-file is detected on load and the previous one is used instead.
-
-Recovery (:meth:`MissionStore.recover`): the recovered field equals the latest good snapshot
-plus every deposit logged after it (``id > last_deposit_id``), re-applied in log order through
-the server's callback. Evaporation/diffusion of the ticks between the snapshot and the crash is
-lost, which is allowed; no acknowledged deposit is. The returned tick is the newest of the
-snapshot's tick and the replayed deposits' ticks; the server resumes after it.
-
-How the server is expected to use it: on a deposit, ``log_deposit`` (False means a resend of a
-deposit already logged: ack it again, do not apply it twice), then ack; apply logged deposits at
-the next field tick; every so often, right after a tick, ``save_snapshot(field, tick,
-store.last_deposit_id)`` while every logged deposit has been applied. After a ``reset`` control,
-snapshot the zeroed field at once so recovery does not bring back the deposits before it.
-
-Sequence numbers must be unique per robot for the whole mission (``UNIQUE(robot_id, seq)`` makes
-resends idempotent): a robot that reboots must not restart its counter at 0, or its new
-deposits would be taken for resends.
-
-One process writes a store; calls are serialised by a lock, so the server may call them from a
-worker thread (the fsync of a deposit commit takes milliseconds).
+SQLite (WAL, ``synchronous=FULL``: nothing acknowledged is lost) plus atomic, checksummed
+``.npz`` snapshots, and recovery as the latest good snapshot plus the deposits logged after it.
+What may be lost by design, the files and how the server uses the store: "The store" in
+docs/mission.md.
 """
 
 from __future__ import annotations
@@ -228,7 +190,7 @@ def _checksum(field: np.ndarray, tick: int, last_deposit_id: int) -> np.ndarray:
 
 
 class MissionStore(Closing):
-    """SQLite log of a mission plus atomic field snapshots; see the module docstring.
+    """SQLite log of a mission plus atomic field snapshots; see "The store" in docs/mission.md.
 
     ``path`` is the database file; snapshots go to ``snapshot_dir`` (default
     ``<path without suffix>.snapshots``). ``clock`` (monotonic, for telemetry batching) and
