@@ -482,8 +482,10 @@ def test_buttons_need_the_operator_token_and_drive_the_server(
     wait_text(page, "#running", "stopped")
     frozen = mission.read(lambda: mc.tick)
     wait_until(page_tick, lambda t: t == frozen, "the page shows the frozen tick")
-    time.sleep(0.6)  # six dashboard frames, twelve loop steps
-    assert page_tick() == frozen == mission.read(lambda: mc.tick)
+    sent = stats().get("latest_sent", 0)  # the dashboard's frames (r1 has no pose: no patches)
+    mission.call(mc.wait_ticks(12))  # twelve loop steps while stopped ...
+    wait_until(lambda: stats().get("latest_sent", 0), lambda n: n >= sent + 3, "three frames")
+    assert page_tick() == frozen == mission.read(lambda: mc.tick)  # ... and the tick stood still
 
     # Start: the tick moves again.
     page.click("#btn-start")

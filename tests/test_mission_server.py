@@ -1,8 +1,10 @@
 """Mission Control server and robot client over loopback: the protocol, refusals, flow control,
-reconnects, crash recovery and the dashboard.
+rate limits, the hello timeout, reconnects, crash recovery and the dashboard.
 
 Every test runs its own server on a free port inside ``asyncio.run`` (no pytest plugins). All
-servers share one grid size, so the field tick compiles once per process.
+servers share one grid size, so the field tick compiles once per process. Tests about time run
+the server on a :class:`FakeClock`: no tick runs and no rate budget refills until the test
+advances it, so they count instead of timing (the real-time limits only catch hangs).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, get_args
 
 import jax.numpy as jnp
 import numpy as np
@@ -31,20 +33,22 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from stigmax.core import field as fieldops
 from stigmax.mission.client import AuthenticationError, RobotClient
+from stigmax.mission.field import patch_values
 from stigmax.mission.messages import (
     Ack,
+    Deposit,
     Error,
     Hello,
-    Patch,
+    RobotMessage,
     Telemetry,
     Welcome,
     decode_server_message,
     encode,
 )
+from stigmax.mission.robot_endpoint import HELLO_POLL_S
 from stigmax.mission.server import (
     MissionConfig,
     MissionControl,
-    _patch_values,
     dashboard_html,
     main_mission_control,
 )
@@ -56,6 +60,19 @@ ARENA = 8.0
 GRID = 32  # one grid size for every server here: one compile of the field tick
 T = TypeVar("T")
 M = TypeVar("M")
+
+
+class FakeClock:
+    """A simulated clock for ``MissionControl(clock=...)``: it moves only when advanced."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
 
 
 def run(coro: Awaitable[T], timeout: float = 45.0) -> T:
@@ -191,7 +208,7 @@ def test_patches_match_the_core_sample_patch() -> None:
     for k, (x, y) in enumerate(points):
         col = min(max(int(np.floor(np.float32(x) / np.float32(cell))), 0), GRID - 1)
         row = min(max(int(np.floor(np.float32(y) / np.float32(cell))), 0), GRID - 1)
-        np.testing.assert_array_equal(_patch_values(host, row, col, 3), np.asarray(want[k, 0]))
+        np.testing.assert_array_equal(patch_values(host, row, col, 3), np.asarray(want[k, 0]))
 
 
 # ----------------------------------------------------------------------------- the protocol
@@ -228,6 +245,13 @@ def test_robot_deposits_and_reads_its_patch_which_evaporates(tmp_path: Path) -> 
     run(body())
 
 
+def test_every_robot_message_type_has_one_handler(tmp_path: Path) -> None:
+    """The robot endpoint dispatches on the message type: one handler for each robot message."""
+    handlers = MissionControl(config(tmp_path))._robots.handlers
+    assert set(handlers) == set(get_args(RobotMessage))
+    assert len(set(handlers.values())) == len(handlers)
+
+
 def test_patches_carry_the_neighbours_from_the_other_robots_telemetry(tmp_path: Path) -> None:
     """The neighbour features come from Mission Control: count within ``neighbour_radius`` of the
     robot's reported position (itself and robots beyond the radius excluded), and the nearest."""
@@ -259,7 +283,7 @@ def test_patches_carry_the_neighbours_from_the_other_robots_telemetry(tmp_path: 
             assert pb.neighbours == 1 and pb.nearest == pytest.approx(0.6, abs=1e-9)
             assert (pc.neighbours, pc.nearest) == (0, None)
             await b.close()  # a closed robot is nobody's neighbour
-            await wait_until(lambda: len(mc._located()) == 2)
+            await wait_until(lambda: len(mc._registry.located()) == 2)
             later = await a.wait_patch(newer_than=mc.tick)
             assert (later.neighbours, later.nearest) == (0, None)
 
@@ -349,31 +373,152 @@ def test_bad_input_is_answered_and_the_others_keep_working(tmp_path: Path) -> No
             await wait_until(lambda: watcher.received_since(seen) >= 5)
             stats = mc.stats
             assert stats.get("exceptions", 0) == 0
-            assert stats["auth_failures"] >= 5
-            gaps = np.diff(watcher.ticks)
-            assert gaps.max() <= 10, "the well-behaved robot missed patches"
+            assert stats["auth_failures"] == 6  # the five refused sockets and the wrong client
+            # Nothing of the abuse reached the well-behaved robot: no error, and its patches
+            # kept coming, newest first (counts, not timing: a slow machine gets fewer ticks).
+            well = mc.session_stats("r2")
+            assert well is not None and well["errors"] == {}
+            assert well["patches_sent"] >= len(watcher.ticks)
+            assert all(np.diff(watcher.ticks) > 0)
 
     run(body())
 
 
 def test_flood_is_rate_limited_without_harm(tmp_path: Path) -> None:
+    """On a clock that stands still exactly ``rate_burst`` frames of a flood pass and every
+    other one is answered ``rate_limited``; the tick and the other robots are not harmed, and
+    once the clock has moved the flooder is served again."""
+    clock = FakeClock()
     cfg = config(tmp_path, rate_hz=20.0, rate_burst=10)
+    period = 1.0 / cfg.tick_hz
 
     async def body() -> None:
-        async with MissionControl(cfg) as mc, PatchWatcher(mc.url) as watcher:
+        async with MissionControl(cfg, clock=clock) as mc, RobotClient(mc.url, "r2", "t2") as good:
+            assert await good.send_telemetry(2.0, 2.0, 0.0)
             ws = await raw_robot(mc, "flood", "tf")
             frame = encode(telemetry(3.0, 3.0))
             await asyncio.gather(*(ws.send(frame, text=True) for _ in range(200)))
-            for _ in range(180):
+            for _ in range(190):
                 assert (await next_error(ws)).code == "rate_limited"
-            assert mc.stats["error.rate_limited"] >= 180
-            seen = len(watcher.ticks)
-            await asyncio.sleep(0.3)  # the bucket refills: the flooder is served again
-            await ws.send(encode(telemetry(3.0, 3.0, seq=2)), text=True)
-            await recv_until(ws, Patch)
-            await wait_until(lambda: watcher.received_since(seen) >= 3)
-            assert mc.stats.get("exceptions", 0) == 0
+            assert mc.stats["error.rate_limited"] == 190  # no token came back meanwhile
+            await ws.send(encode(Deposit(seq=98, x=1.0, y=1.0, amount=0.1)), text=True)
+            assert (await next_error(ws)).code == "rate_limited"  # the bucket is still empty
+            for _ in range(3):  # the tick goes on, and so do the other robot's patches
+                tick = mc.tick
+                clock.advance(period)
+                assert (await good.wait_patch(newer_than=tick)).tick == tick + 1
+            clock.advance(0.3)  # the bucket refills: the flooder is served again
+            await ws.send(encode(Deposit(seq=99, x=1.0, y=1.0, amount=0.1)), text=True)
+            assert (await recv_until(ws, Ack)).seq == 99
+            assert mc.stats["error.rate_limited"] == 191
+            well = mc.session_stats("r2")
+            assert well is not None and well["errors"] == {}
+            assert not good.errors and mc.stats.get("exceptions", 0) == 0
             await ws.close()
+
+    run(body())
+
+
+def test_rate_limits_are_kept_across_reconnects(tmp_path: Path) -> None:
+    """The token bucket belongs to the robot id: reconnecting does not refill it."""
+    clock = FakeClock()
+    cfg = config(tmp_path, rate_hz=1.0, rate_burst=5)
+
+    def deposit(seq: int) -> str:
+        return encode(Deposit(seq=seq, x=1.0, y=1.0, amount=0.1)).decode()
+
+    async def body() -> None:
+        async with MissionControl(cfg, clock=clock) as mc:
+            ws = await raw_robot(mc, "flood", "tf")
+            for seq in range(5):
+                await ws.send(deposit(seq))
+                assert (await recv_until(ws, Ack)).seq == seq
+            await ws.send(deposit(5))
+            assert (await next_error(ws)).code == "rate_limited"
+            await ws.close()
+            await wait_until(lambda: mc.session_stats("flood") is None)
+
+            ws = await raw_robot(mc, "flood", "tf")  # the hello itself is not rate-limited
+            await ws.send(deposit(6))
+            err = await next_error(ws)
+            assert err.code == "rate_limited" and "flood exceeds rate_hz=1.0" in err.message
+            clock.advance(1.0)  # one token at rate_hz=1
+            await ws.send(deposit(7))
+            assert (await recv_until(ws, Ack)).seq == 7
+            await ws.send(deposit(8))
+            assert (await next_error(ws)).code == "rate_limited"
+            assert mc.stats["connections"] == 2 and mc.stats["error.rate_limited"] == 3
+            assert sorted(d.seq for d in mc.store.deposits_after(0)) == [0, 1, 2, 3, 4, 7]
+            await ws.close()
+
+    run(body())
+
+
+def test_a_socket_that_never_says_hello_is_closed_at_the_hello_timeout(tmp_path: Path) -> None:
+    """The hello deadline runs on the server's clock: short of it the socket stays open,
+    past it the server answers ``unauthenticated`` and closes (1008)."""
+    clock = FakeClock()
+    cfg = config(tmp_path, hello_timeout_s=5.0)
+
+    async def body() -> None:
+        async with MissionControl(cfg, clock=clock) as mc:
+            silent = await websockets.connect(mc.url)
+            talker = await websockets.connect(mc.url)
+            await talker.send("{")  # a malformed frame does not restart the deadline
+            refusal = decode_server_message(await talker.recv())
+            assert isinstance(refusal, Error) and refusal.code == "bad_json"
+            clock.advance(4.9)
+            with pytest.raises(asyncio.TimeoutError):  # the server looked at its clock meanwhile
+                await asyncio.wait_for(silent.recv(), 3 * HELLO_POLL_S)
+            assert mc.stats.get("auth_failures", 0) == 0
+            clock.advance(0.2)
+            for conn in (silent, talker):
+                err = decode_server_message(await asyncio.wait_for(conn.recv(), 10.0))
+                assert isinstance(err, Error) and err.code == "unauthenticated"
+                assert "hello_timeout_s=5.0" in err.message
+                with pytest.raises(ConnectionClosed):
+                    await asyncio.wait_for(conn.recv(), 10.0)
+                assert conn.close_code == 1008
+            assert mc.stats["auth_failures"] == 2 and mc.stats.get("connections", 0) == 0
+
+    run(body())
+
+
+def test_more_deposits_in_one_tick_than_one_batch_are_each_applied_once(tmp_path: Path) -> None:
+    """600 deposits acked while the clock stands still (no tick) are applied by the next tick,
+    in three compiled batches of ``deposit_batch=256``: each stored once, acked once and in
+    the field once, where the core deposit puts it."""
+    clock = FakeClock()
+    cfg = config(tmp_path, evaporation=0.0, diffusion=0.0, rate_burst=1000, max_outbox=64)
+    n = 600
+    assert n > 2 * cfg.deposit_batch
+
+    async def body() -> None:
+        async with MissionControl(cfg, clock=clock) as mc, RobotClient(mc.url, "r1", "t1") as robot:
+            rng = np.random.default_rng(3)
+            points = rng.uniform(0.0, ARENA, (n, 2))
+            amounts = rng.uniform(0.01, 1.0, n)
+            seqs = [
+                await robot.deposit(float(x), float(y), float(a))
+                for (x, y), a in zip(points, amounts, strict=True)
+            ]
+            await robot.wait_acked(timeout=30.0)
+            tick = mc.tick
+            assert mc.stats["acks"] == n and mc.stats.get("deposits_applied", 0) == 0
+            clock.advance(1.0 / cfg.tick_hz)
+            await mc.wait_ticks(1)
+            assert mc.tick == tick + 1 and mc.stats["deposits_applied"] == n
+            stored = mc.store.deposits_after(0)
+            assert sorted(d.seq for d in stored) == sorted(seqs)  # once each
+            assert mc.stats["deposits_logged"] == n and "deposits_duplicate" not in mc.stats
+            assert mc.total_mass() == pytest.approx(float(amounts.sum()), rel=1e-5)
+            want = fieldops.deposit(
+                jnp.zeros((1, GRID, GRID), jnp.float32),
+                jnp.asarray(points, jnp.float32),
+                jnp.asarray(amounts, jnp.float32),
+                ARENA / GRID,
+            )
+            np.testing.assert_allclose(mc.field(), np.asarray(want)[0], rtol=1e-5, atol=1e-6)
 
     run(body())
 
@@ -393,22 +538,21 @@ def test_a_client_that_never_reads_costs_one_patch(tmp_path: Path) -> None:
             ws = await raw_robot(mc, "slow", "ts", sock=sock, max_queue=1)
             await ws.send(encode(telemetry(4.0, 4.0)), text=True)
             seen = len(watcher.ticks)
-            worst_pending = worst_buffer = 0
-            deadline = time.monotonic() + 8.0
-            while time.monotonic() < deadline:
+            worst = {"pending_patches": 0, "write_buffer": 0}
+
+            def twenty_dropped() -> bool:
                 s = mc.session_stats("slow")
                 assert s is not None
-                worst_pending = max(worst_pending, s["pending_patches"])
-                worst_buffer = max(worst_buffer, s["write_buffer"])
-                if s["patches_dropped"] >= 20:
-                    break
-                await asyncio.sleep(0.01)
-            s = mc.session_stats("slow")
-            assert s is not None and s["patches_dropped"] >= 20, s
-            assert worst_pending <= 1
-            assert worst_buffer <= 2**15 + 64 * 1024  # write limit + one patch frame
+                for key in worst:
+                    worst[key] = max(worst[key], s[key])
+                return s["patches_dropped"] >= 20
+
+            await wait_until(twenty_dropped, timeout=20.0)
+            assert worst["pending_patches"] <= 1
+            assert worst["write_buffer"] <= 2**15 + 64 * 1024  # write limit + one patch frame
             assert mc.stats["latest_dropped"] >= 20
-            assert watcher.received_since(seen) >= 5  # the others are not slowed down
+            # The others are not held up: the reading robot keeps getting its patches.
+            await wait_until(lambda: watcher.received_since(seen) >= 5)
             ws.transport.abort()
 
     run(body())

@@ -65,6 +65,25 @@ def test_duplicate_deposit_is_stored_once(db: Path) -> None:
         assert store.last_deposit_id == deposits[-1].id
 
 
+def test_a_batch_larger_than_one_insert_is_stored_once_each(db: Path) -> None:
+    """``log_batch`` inserts in chunks of 2000 rows: 4,500 deposits (with a resend inside the
+    batch and one of a deposit logged before) are each stored once and flagged right."""
+    n = 4500
+    with MissionStore(db) as store:
+        assert store.log_deposit("r1", 2999, 0, 1.0, 1.0, 0.5) is True
+        rows = [("r1", seq, 1, 1.0 + seq % 7, 2.0, 0.001 * (seq % 9 + 1)) for seq in range(n)]
+        rows.insert(3000, ("r1", 10, 1, 5.0, 5.0, 0.9))  # a resend of seq 10 in the same batch
+        fresh = store.log_batch((), rows)
+        assert len(fresh) == n + 1
+        assert fresh.count(False) == 2  # seq 2999 (logged before) and the resend of seq 10
+        assert fresh[2999] is False and fresh[3000] is False and fresh[10] is True
+        stored = store.deposits_after(0)
+        assert sorted(d.seq for d in stored) == list(range(n))  # once each
+        assert next(d for d in stored if d.seq == 10).amount == pytest.approx(0.002)
+        assert next(d for d in stored if d.seq == 2999).amount == 0.5  # the first copy wins
+    assert _count(db, "deposits") == n
+
+
 def test_deposit_is_committed_when_log_returns(db: Path) -> None:
     with MissionStore(db, telemetry_batch=1000, telemetry_interval_s=1e9) as store:
         _telemetry(store, 1)
