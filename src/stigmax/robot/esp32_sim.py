@@ -1,20 +1,10 @@
-"""A simulated ESP32 on a pseudo-terminal, so the robot runtime can be tested without hardware.
+"""A simulated ESP32 on a pseudo-terminal, so the robot stack runs and is tested without hardware.
 
-The host opens :attr:`SimulatedEsp32.port` (``/dev/pts/N``) with pyserial exactly as it would open
-the real UART. Behind it a background thread does what the firmware does: runs
-:class:`~stigmax.robot.serial_link.McuProtocol` on the received bytes, drives a differential-drive
-robot in a rectangular arena with circular obstacles at a fixed physics rate, counts encoder ticks,
-ray-casts a scanning ToF sensor, optionally works a gripper against a shared world object
-(:class:`Gripper`) and sends ``state`` telemetry. Faults can be injected
-(:meth:`SimulatedEsp32.corrupt_next`, :meth:`SimulatedEsp32.drop_next`) to exercise the link's
-error handling.
-
-Conventions: arena ``[0, width] x [0, height]`` metres; pose ``(x, y, heading)`` with heading in
-radians, counter-clockwise from +x, wrapped to ``[-pi, pi)``; ToF distances from the robot centre.
-
-Not modelled: baud-rate limits, motor dynamics (speeds change instantly), wheel slip except against
-walls (the wheels keep turning and the encoders keep counting when a wall blocks the robot),
-sensor blind zones.
+:class:`SimulatedEsp32` answers the serial protocol (:class:`~stigmax.robot.mcu_protocol.McuProtocol`)
+on a pty and drives a differential-drive robot in a walled arena with obstacles: encoders, a
+scanning ToF sensor, an optional gripper against a shared world (:class:`Gripper`), and injectable
+faults. Physics runs in fixed ticks, either against a clock (real time) or only when the owner
+steps it (``realtime=False``: simulated time). See ``docs/robot.md``.
 """
 
 from __future__ import annotations
@@ -26,17 +16,19 @@ import select
 import threading
 import time
 import tty
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
 
-from stigmax.robot.serial_link import FRAME_START, MAX_RAYS, McuProtocol
+from stigmax.robot.framing import FRAME_START, MAX_RAYS
+from stigmax.robot.mcu_protocol import McuProtocol
 
 __all__ = ["Gripper", "SimulatedEsp32", "cast_ray", "integrate_pose", "wrap_angle"]
 
 _TX_CAP = 64 * 1024  # bytes of unsent output kept while the host is not reading
 _MAX_CATCHUP = 10  # physics ticks run back to back when the thread was held up
+_IO_WAIT_S = 0.05  # longest select() wait of the I/O thread when no physics tick is due
 
 
 class Gripper(Protocol):
@@ -165,6 +157,57 @@ def _non_negative(name: str, value: Any) -> float:
     return float(value)
 
 
+def _check_circles(obstacles: Sequence[Sequence[float]]) -> tuple[tuple[float, float, float], ...]:
+    out = []
+    for i, o in enumerate(obstacles):
+        if len(o) != 3:
+            raise ValueError(f"obstacles[{i}] must be (cx, cy, radius) in m, got {o!r}")
+        out.append(
+            (
+                _non_negative(f"obstacles[{i}] cx", o[0]),
+                _non_negative(f"obstacles[{i}] cy", o[1]),
+                _positive(f"obstacles[{i}] radius", o[2]),
+            )
+        )
+    return tuple(out)
+
+
+def _check_rects(
+    rects: Sequence[Sequence[float]],
+) -> tuple[tuple[float, float, float, float], ...]:
+    out = []
+    for i, r in enumerate(rects):
+        if (
+            len(r) != 4
+            or not all(_is_finite_number(v) for v in r)
+            or not (r[0] < r[2] and r[1] < r[3])
+        ):
+            raise ValueError(
+                f"rects[{i}] must be (x_min, y_min, x_max, y_max) in m with min < max, got {r!r}"
+            )
+        out.append((float(r[0]), float(r[1]), float(r[2]), float(r[3])))
+    return tuple(out)
+
+
+def _scan_angles(
+    n_rays: int, tof_fov_deg: float, tof_angles: Sequence[float] | None
+) -> tuple[float, ...]:
+    """The ToF scan angles (rad, rounded to 1e-6): explicit, or ``n_rays`` over the field of view."""
+    if tof_angles is None:
+        if isinstance(n_rays, bool) or not isinstance(n_rays, int) or not 1 <= n_rays <= MAX_RAYS:
+            raise ValueError(f"n_rays must be an integer in 1..{MAX_RAYS}, got {n_rays!r}")
+        fov = math.radians(_non_negative("tof_fov_deg", tof_fov_deg))
+        angles = [0.0] if n_rays == 1 else list(np.linspace(-fov / 2, fov / 2, n_rays))
+    else:
+        angles = [float(a) for a in tof_angles]
+        if not 1 <= len(angles) <= MAX_RAYS:
+            raise ValueError(f"tof_angles must have 1..{MAX_RAYS} angles, got {len(angles)}")
+        for i, a in enumerate(angles):
+            if not -math.pi <= a <= math.pi:
+                raise ValueError(f"tof_angles[{i}] must be in [-pi, pi] rad, got {a!r}")
+    return tuple(round(float(a), 6) for a in angles)
+
+
 class SimulatedEsp32:
     """A fake ESP32 speaking the serial protocol on a pty, with a simulated robot behind it.
 
@@ -176,9 +219,13 @@ class SimulatedEsp32:
     ``ping``, because a host that opens the port later (pyserial flushes the input on open) would
     otherwise never see one. ``state`` telemetry goes out every ``1 / telemetry_hz`` seconds.
 
-    Time: physics runs in fixed ticks of ``1 / physics_hz`` simulated seconds, scheduled against
-    the wall clock (missed ticks are caught up, up to 10 at a time), so simulated time tracks
-    real time; the protocol's watchdog and ``ms`` use simulated time.
+    Time: physics runs in fixed ticks of ``1 / physics_hz`` simulated seconds; :attr:`sim_time` is
+    the tick count over ``physics_hz``, and the protocol's watchdog and ``ms`` use it. With
+    ``realtime=True`` the started thread schedules ticks against ``clock`` (missed ticks are caught
+    up, up to 10 at a time), so simulated time tracks that clock. With ``realtime=False`` the
+    thread only serves the pty and simulated time moves only through :meth:`step` and
+    :meth:`advance`: a test (or a lockstep swarm) decides exactly how much time passes, however
+    slow the machine is.
 
     Args:
         physics_hz: physics ticks per second.
@@ -206,6 +253,9 @@ class SimulatedEsp32:
             (``close: true`` while holding nothing) or :meth:`Gripper.release` (``close: false``
             while holding) at the true position. None: no gripper, ``grip`` frames are acked and
             ignored, and neither field is sent (as on an ESP32 without the servo).
+        realtime: True: the thread runs the physics on ``clock``; False: only :meth:`step` and
+            :meth:`advance` do (see Time above).
+        clock: monotonic seconds the real-time thread schedules ticks on.
     """
 
     def __init__(
@@ -231,6 +281,8 @@ class SimulatedEsp32:
         wheel_noise_std: float = 0.0,
         seed: int = 0,
         gripper: Gripper | None = None,
+        realtime: bool = True,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.physics_hz = _positive("physics_hz", physics_hz)
         self.telemetry_hz = _positive("telemetry_hz", telemetry_hz)
@@ -254,48 +306,9 @@ class SimulatedEsp32:
             raise ValueError(f"arena must be (width, height) in m, got {arena!r}")
         self.arena = (_positive("arena width", arena[0]), _positive("arena height", arena[1]))
         self.robot_radius = _positive("robot_radius", robot_radius)
-        self.obstacles: tuple[tuple[float, float, float], ...] = ()
-        obs = []
-        for i, o in enumerate(obstacles):
-            if len(o) != 3:
-                raise ValueError(f"obstacles[{i}] must be (cx, cy, radius) in m, got {o!r}")
-            obs.append(
-                (
-                    _non_negative(f"obstacles[{i}] cx", o[0]),
-                    _non_negative(f"obstacles[{i}] cy", o[1]),
-                    _positive(f"obstacles[{i}] radius", o[2]),
-                )
-            )
-        self.obstacles = tuple(obs)
-        boxes = []
-        for i, r in enumerate(rects):
-            if (
-                len(r) != 4
-                or not all(_is_finite_number(v) for v in r)
-                or not (r[0] < r[2] and r[1] < r[3])
-            ):
-                raise ValueError(
-                    f"rects[{i}] must be (x_min, y_min, x_max, y_max) in m with min < max, got {r!r}"
-                )
-            boxes.append(tuple(float(v) for v in r))
-        self.rects: tuple[tuple[float, float, float, float], ...] = tuple(boxes)  # type: ignore[assignment]
-        if tof_angles is None:
-            if (
-                isinstance(n_rays, bool)
-                or not isinstance(n_rays, int)
-                or not 1 <= n_rays <= MAX_RAYS
-            ):
-                raise ValueError(f"n_rays must be an integer in 1..{MAX_RAYS}, got {n_rays!r}")
-            fov = math.radians(_non_negative("tof_fov_deg", tof_fov_deg))
-            angles = [0.0] if n_rays == 1 else list(np.linspace(-fov / 2, fov / 2, n_rays))
-        else:
-            angles = [float(a) for a in tof_angles]
-            if not 1 <= len(angles) <= MAX_RAYS:
-                raise ValueError(f"tof_angles must have 1..{MAX_RAYS} angles, got {len(angles)}")
-            for i, a in enumerate(angles):
-                if not -math.pi <= a <= math.pi:
-                    raise ValueError(f"tof_angles[{i}] must be in [-pi, pi] rad, got {a!r}")
-        self.tof_angles = tuple(round(float(a), 6) for a in angles)
+        self.obstacles = _check_circles(obstacles)
+        self.rects = _check_rects(rects)
+        self.tof_angles = _scan_angles(n_rays, tof_fov_deg, tof_angles)
         self.tof_range = _positive("tof_range", tof_range)
         self.tof_noise_std = _non_negative("tof_noise_std", tof_noise_std)
         self.wheel_noise_std = _non_negative("wheel_noise_std", wheel_noise_std)
@@ -309,7 +322,10 @@ class SimulatedEsp32:
         self._pose = (x, y, wrap_angle(heading))
         self._rng = np.random.default_rng(seed)
         self._fault_rng = random.Random(seed)
+        self.realtime = bool(realtime)
+        self._clock = clock
         self._sim_time = 0.0
+        self._last_state_seq: int | None = None
         self._next_telemetry = 0.0
         self._travel = [0.0, 0.0]  # metres rolled by each wheel
         self._lock = threading.RLock()
@@ -383,9 +399,16 @@ class SimulatedEsp32:
 
     @property
     def sim_time(self) -> float:
-        """Simulated seconds since construction."""
+        """Simulated seconds since construction: physics ticks over ``physics_hz``."""
         with self._lock:
             return self._sim_time
+
+    @property
+    def last_state_seq(self) -> int | None:
+        """The MCU seq of the newest ``state`` frame sent (None before the first): a host that
+        has read the frame with this seq is up to date with the physics."""
+        with self._lock:
+            return self._last_state_seq
 
     @property
     def stats(self) -> dict[str, int]:
@@ -426,8 +449,8 @@ class SimulatedEsp32:
         """One physics tick: watchdog, wheel noise, pose, collisions, encoders, telemetry."""
         with self._lock:
             dt = 1.0 / self.physics_hz
-            self._sim_time += dt
             self._counts["ticks"] += 1
+            self._sim_time = self._counts["ticks"] / self.physics_hz  # no drift from summing dt
             self.protocol.check_watchdog()
             v_left, v_right = self.protocol.wheel_speeds
             if self.wheel_noise_std and (v_left or v_right):
@@ -442,8 +465,24 @@ class SimulatedEsp32:
             if self._sim_time + 1e-9 >= self._next_telemetry:
                 self._next_telemetry += 1.0 / self.telemetry_hz
                 hold = self._holding if self.gripper is not None else None
+                self._last_state_seq = self.protocol.next_frame_seq
                 frame = self.protocol.state_frame(self._ticks(0), self._ticks(1), self.scan(), hold)
                 self._queue(frame)
+
+    def advance(self, seconds: float) -> int:
+        """Runs the physics for ``seconds`` of simulated time (rounded to whole ticks) and, when
+        started, sends the telemetry at once; returns the ticks run.
+
+        The way to move time with ``realtime=False``; with a real-time thread running too, both
+        advance the same simulation.
+        """
+        ticks = round(_non_negative("seconds", seconds) * self.physics_hz)
+        with self._lock:
+            for _ in range(ticks):
+                self.step()
+            if self._master is not None:
+                self._flush()
+        return ticks
 
     def _on_grip(self, close: bool) -> None:
         """Carries out an applied ``grip`` frame (the protocol calls it once per new seq).
@@ -510,9 +549,8 @@ class SimulatedEsp32:
         self._tx += frame
 
     def _flush(self) -> None:
-        assert self._master is not None
         with self._lock:
-            while self._tx:
+            while self._tx and self._master is not None:
                 try:
                     n = os.write(self._master, self._tx)
                 except BlockingIOError:
@@ -545,11 +583,12 @@ class SimulatedEsp32:
             self._stop_event.set()
             self._thread.join(timeout=5.0)
             self._thread = None
-        for fd in (self._master, self._slave):
+        with self._lock:  # advance() may be flushing from another thread
+            fds, self._master, self._slave = (self._master, self._slave), None, None
+            self._port = None
+        for fd in fds:
             if fd is not None:
                 os.close(fd)
-        self._master = self._slave = None
-        self._port = None
         if self._error is not None:
             error, self._error = self._error, None
             raise RuntimeError("the simulated ESP32 thread failed") from error
@@ -567,14 +606,19 @@ class SimulatedEsp32:
             self._error = e
 
     def _loop(self) -> None:
+        """The firmware's main loop: serve the pty and, in real time, run the physics ticks due."""
         assert self._master is not None
         master = self._master
         period = 1.0 / self.physics_hz
-        next_tick = time.monotonic() + period
+        next_tick = self._clock() + period
         while not self._stop_event.is_set():
             self._flush()
-            timeout = max(0.0, next_tick - time.monotonic())
-            readable, _, _ = select.select([master], [], [], timeout)
+            if self.realtime:
+                wait = min(max(0.0, next_tick - self._clock()), period)
+            else:
+                wait = _IO_WAIT_S
+            writing = [master] if self._tx else []  # the host is slow to read: wait to write
+            readable, _, _ = select.select([master], writing, [], wait)
             if readable:
                 try:
                     data = os.read(master, 4096)
@@ -584,12 +628,19 @@ class SimulatedEsp32:
                     with self._lock:
                         for frame in self.protocol.feed(data):
                             self._queue(frame)
-            now = time.monotonic()
-            done = 0
-            while now >= next_tick and done < _MAX_CATCHUP:
-                self.step()
-                next_tick += period
-                done += 1
-            if now - next_tick > _MAX_CATCHUP * period:
+            if self.realtime:
+                next_tick = self._run_due_ticks(next_tick, period)
+
+    def _run_due_ticks(self, next_tick: float, period: float) -> float:
+        """Runs the ticks ``clock`` says are due (at most 10); returns when the next one is."""
+        now = self._clock()
+        done = 0
+        while now >= next_tick and done < _MAX_CATCHUP:
+            self.step()
+            next_tick += period
+            done += 1
+        if now - next_tick > _MAX_CATCHUP * period:
+            with self._lock:
                 self._counts["overruns"] += 1
-                next_tick = now + period
+            next_tick = now + period
+        return next_tick
