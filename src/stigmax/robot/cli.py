@@ -1,23 +1,8 @@
 """``stigmax robot``: run a policy on a real robot, or on a swarm of simulated ones.
 
-Real robot (on its Raspberry Pi, the ESP32 on a UART)::
-
-    stigmax robot --policy policy.onnx --serial /dev/ttyAMA0 --id r1 --token-file r1.token \\
-        --server ws://mission-control:8765/robot --arena-size 2 --dt 0.1
-
-Simulated robots (each a full runtime + serial link + Mission Control link, against a
-simulated ESP32 on a pseudo-terminal and a shared simulated food world)::
-
-    stigmax robot --policy rules --simulated 10 --tokens tokens.yaml \\
-        --server ws://127.0.0.1:8765/robot --arena-size 2 --dt 0.1 --duration 60
-
-``--print-mission-config`` prints the Mission Control settings that match the policy at this
-scale and control period (pass them to ``stigmax mission-control --config``); a robot refuses a
-server whose geometry differs.
-
-The policy is ``rules`` (the scripted ant rules) or an ONNX file from ``stigmax export`` (it
-carries the constants of the env it was trained in). The simulated world is ``foraging-v0``'s
-default layout for ``--seed``, scaled to ``--arena-size``.
+A real robot drives its ESP32 over ``--serial``; ``--simulated N`` runs N full robot stacks
+against simulated ESP32s and a shared food world; ``--print-mission-config`` prints the matching
+Mission Control settings. Usage examples are in ``docs/robot.md``.
 """
 
 from __future__ import annotations

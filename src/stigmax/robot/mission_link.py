@@ -1,16 +1,9 @@
-"""The robot runtime's link to Mission Control: a blocking facade over the asyncio client.
+"""The robot runtime's link to Mission Control: a non-blocking facade over the asyncio client.
 
-:class:`~stigmax.robot.runtime.RobotRuntime` is a plain loop that must never wait on the network
-(a late patch must not stall the wheels), while :class:`~stigmax.mission.client.RobotClient` is
-asyncio. :class:`MissionLink` runs the client on an event loop thread (:class:`LoopThread`, which
-many robots of one process can share) and gives the runtime what its
-:class:`~stigmax.robot.runtime.MissionClient` protocol asks for, each call returning at once:
-the newest patch, the neighbours it carries, and queued deposits and telemetry. Deposits keep the
-client's guarantee (kept and resent until acknowledged, across reconnects).
-
-:meth:`MissionLink.check_params` compares the server's welcome with the policy's
-:class:`~stigmax.robot.runtime.SimParams`: a robot whose arena, grid, tick rate or neighbour range differs
-from the server's would read a field it was not trained on, so that is refused before it moves.
+:class:`MissionLink` runs a :class:`~stigmax.mission.client.RobotClient` on an event-loop thread
+(:class:`LoopThread`, shareable by many robots) and answers the runtime's
+:class:`~stigmax.robot.runtime.MissionClient` calls at once; :meth:`MissionLink.check_params`
+refuses a server whose geometry differs from the policy's. See ``docs/robot.md``.
 """
 
 from __future__ import annotations

@@ -1,16 +1,11 @@
-"""Simulated robots: each one a full robot stack against a simulated body, on one machine.
+"""Simulated robots: each one the full robot stack against a simulated body, on one machine.
 
-A simulated robot is everything a real one runs (:class:`~stigmax.robot.runtime.RobotRuntime`,
-its :class:`~stigmax.robot.serial_link.SerialLink` over a real pseudo-terminal and its
-:class:`~stigmax.robot.mission_link.MissionLink` to Mission Control over a real WebSocket) with
-only the physics simulated: a :class:`~stigmax.robot.esp32_sim.SimulatedEsp32` per robot (motors,
-encoders, ToF, gripper) and one shared :class:`~stigmax.robot.world.FoodWorld` (the items the
-cameras see and the grippers take). So a swarm run here exercises the same code, wire formats and
-timing a deployment does; only the sensors' truth comes from a model.
-
-Each robot's control loop runs on its own thread at its control period; the Mission Control links
-share one event loop thread. :func:`run_simulated_swarm` builds the swarm, runs it for a while and
-returns a :class:`SwarmResult` with what the world, the links and the MCUs counted.
+A :class:`SimulatedRobot` is everything a real robot runs (runtime, serial link over a real pty,
+Mission Control link over a real WebSocket) with only the physics simulated (a
+:class:`~stigmax.robot.esp32_sim.SimulatedEsp32` each, one shared
+:class:`~stigmax.robot.world.FoodWorld`). :func:`run_simulated_swarm` runs a swarm either in real
+time (a control thread per robot) or in lockstep simulated time (``realtime=False``: every robot
+steps once per ``dt`` of simulated physics, however fast the machine is). See ``docs/robot.md``.
 """
 
 from __future__ import annotations
@@ -43,6 +38,8 @@ __all__ = ["RobotStats", "SimulatedRobot", "SwarmResult", "run_simulated_swarm",
 
 log = logging.getLogger(__name__)
 _NEIGHBOURS = FEATURES.index("neighbours")
+_TELEMETRY_WAIT_S = 5.0  # lockstep: longest wall wait for a state frame already sent (a hang guard)
+_LOCKSTEP_ACK_TIMEOUT_S = 0.5  # lockstep: nothing simulated waits on an ack, so be patient
 
 
 def start_poses(
@@ -73,6 +70,7 @@ class RobotStats:
 
     ``max_pheromone`` and ``max_neighbours`` are the largest pheromone-antenna and neighbour
     features its policy saw: both are only non-zero if Mission Control's patches reached it.
+    ``stale_steps``: lockstep steps taken without the newest telemetry (it never arrived).
     """
 
     robot_id: str
@@ -84,6 +82,7 @@ class RobotStats:
     max_neighbours: float = 0.0
     unacked: int = 0
     failed_sends: int = 0
+    stale_steps: int = 0
     serial: dict[str, int] = dataclasses.field(default_factory=dict)
     mcu: dict[str, int] = dataclasses.field(default_factory=dict)
     error: str | None = None
@@ -99,6 +98,7 @@ class SwarmResult:
         items: items in the world.
         seconds: wall-clock duration of the control loops.
         robots: per-robot :class:`RobotStats`.
+        sim_seconds: simulated seconds the physics ran (lockstep: control steps times ``dt``).
     """
 
     delivered: int
@@ -106,6 +106,7 @@ class SwarmResult:
     items: int
     seconds: float
     robots: list[RobotStats]
+    sim_seconds: float = 0.0
 
     @property
     def deposits(self) -> int:
@@ -128,7 +129,8 @@ class SwarmResult:
         crc = sum(r.serial.get("crc_errors", 0) for r in self.robots)
         retries = sum(r.serial.get("resent", 0) for r in self.robots)
         return (
-            f"{len(self.robots)} robots, {self.seconds:.1f} s, {acted} control steps: "
+            f"{len(self.robots)} robots, {self.seconds:.1f} s ({self.sim_seconds:.1f} s "
+            f"simulated), {acted} control steps: "
             f"{self.delivered}/{self.items} items delivered ({self.pickups} picked up), "
             f"{self.deposits} deposits ({self.unacked} un-acked), serial: {crc} bad frames, "
             f"{retries} resends; {len(self.errors)} robot failures"
@@ -137,7 +139,12 @@ class SwarmResult:
 
 class SimulatedRobot:
     """One robot: a simulated MCU on a pty, the serial link, the Mission Control link, the
-    runtime, and a control thread. Start with :meth:`start`, end with :meth:`stop`."""
+    runtime, and (in real time) a control thread. Start with :meth:`start`, end with :meth:`stop`.
+
+    ``realtime=False``: the MCU runs no physics of its own and there is no control thread; the
+    owner alternates :meth:`advance` (physics) and :meth:`control_step` (one runtime step on the
+    telemetry that physics produced), as :func:`run_simulated_swarm` does in lockstep.
+    """
 
     def __init__(
         self,
@@ -153,9 +160,11 @@ class SimulatedRobot:
         loop: LoopThread | None = None,
         seed: int = 0,
         esp32: Mapping[str, Any] | None = None,
+        realtime: bool = True,
     ) -> None:
         self.robot_id = robot_id
         self.params = params
+        self.realtime = bool(realtime)
         radius = params.agent_radius
         wheel_base = 1.6 * radius
         opts: dict[str, Any] = {
@@ -177,6 +186,7 @@ class SimulatedRobot:
             opts["rects"] = layout.rects
         opts.update(esp32 or {})
         opts["physics_hz"] = max(opts["physics_hz"], opts["telemetry_hz"])
+        opts["realtime"] = self.realtime
         self.mcu = SimulatedEsp32(**opts)
         self.world = world
         self.url, self.token, self.policy = url, token, policy
@@ -195,9 +205,13 @@ class SimulatedRobot:
         return (x, y) if math.hypot(x - nx, y - ny) <= self.params.nest_radius else None
 
     def start(self) -> None:
-        """Boots the MCU, opens the serial port, connects to Mission Control, starts the loop."""
+        """Boots the MCU, opens the serial port, connects to Mission Control, starts the loop
+        (in real time; in lockstep the owner steps the robot)."""
         self.mcu.start()
-        self.link = open_link(self.mcu.port)
+        if self.realtime:
+            self.link = open_link(self.mcu.port)
+        else:
+            self.link = open_link(self.mcu.port, ack_timeout=_LOCKSTEP_ACK_TIMEOUT_S)
         self.link.ping()  # the MCU answers with a hello (constants, scan angles, gripper)
         if self.url is not None:
             self.mission = MissionLink(self.url, self.robot_id, self.token, loop=self._loop)
@@ -217,38 +231,57 @@ class SimulatedRobot:
             food_sensor=self.world.camera(lambda: self.mcu.pose),
             position_fix=self._nest_fix,
         )
-        self._thread = threading.Thread(
-            target=self._run, name=f"robot-{self.robot_id}", daemon=True
-        )
-        self._thread.start()
+        if self.realtime:
+            self._thread = threading.Thread(
+                target=self._run, name=f"robot-{self.robot_id}", daemon=True
+            )
+            self._thread.start()
 
-    def _run(self) -> None:
-        assert self.runtime is not None
-        period = self.params.dt
-        next_t = time.monotonic()
+    def advance(self, seconds: float) -> None:
+        """Lockstep: runs the MCU's physics for ``seconds`` of simulated time."""
+        self.mcu.advance(seconds)
+
+    def control_step(self) -> bool:
+        """One runtime step, counted in :attr:`stats`; False once the robot has failed.
+
+        In lockstep it first reads the telemetry the last :meth:`advance` sent, so the policy
+        acts on the pose the physics reached, not on whatever the pty had delivered so far.
+        """
+        if self.stats.error is not None:
+            return False
+        assert self.runtime is not None and self.link is not None
         try:
-            while not self._stop.is_set():
-                res = self.runtime.step()
-                self.stats.steps += 1
-                self.stats.acted += int(res.acted)
-                self.stats.deposits += int(res.deposited)
-                self.stats.grips += int(res.grip is not None)
-                if res.obs is not None:
-                    self.stats.max_pheromone = max(
-                        self.stats.max_pheromone, float(res.obs[1:5].max())
-                    )
-                    self.stats.max_neighbours = max(
-                        self.stats.max_neighbours, float(res.obs[_NEIGHBOURS])
-                    )
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    self._stop.wait(delay)
-                else:
-                    next_t = time.monotonic()
+            if not self.realtime:
+                link, want = self.link, self.mcu.last_state_seq
+                fresh = want is None or link.wait(
+                    lambda: (link.latest_state or {}).get("seq") == want, _TELEMETRY_WAIT_S
+                )
+                self.stats.stale_steps += int(not fresh)
+            res = self.runtime.step()
         except Exception as exc:  # one robot's failure must not take the swarm down
             log.exception("robot %s: control loop failed", self.robot_id)
             self.stats.error = f"{type(exc).__name__}: {exc}"
+            return False
+        self.stats.steps += 1
+        self.stats.acted += int(res.acted)
+        self.stats.deposits += int(res.deposited)
+        self.stats.grips += int(res.grip is not None)
+        if res.obs is not None:
+            self.stats.max_pheromone = max(self.stats.max_pheromone, float(res.obs[1:5].max()))
+            self.stats.max_neighbours = max(self.stats.max_neighbours, float(res.obs[_NEIGHBOURS]))
+        return True
+
+    def _run(self) -> None:
+        """The real-time control thread: a step every ``dt`` of the wall clock."""
+        period = self.params.dt
+        next_t = time.monotonic()
+        while not self._stop.is_set() and self.control_step():
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()
 
     def stop(self, drain_s: float = 5.0) -> RobotStats:
         """Stops the loop and the motors, drains the deposits, closes everything."""
@@ -268,6 +301,63 @@ class SimulatedRobot:
         return self.stats
 
 
+def _finished(
+    t: float,
+    duration_s: float | None,
+    until_delivered: int | None,
+    world: FoodWorld,
+    robots: list[SimulatedRobot],
+) -> bool:
+    if duration_s is not None and t >= duration_s - 1e-9:
+        return True
+    if until_delivered is not None and world.delivered >= until_delivered:
+        return True
+    return all(r.stats.error for r in robots)
+
+
+def _run_realtime(
+    robots: list[SimulatedRobot],
+    world: FoodWorld,
+    duration_s: float | None,
+    until_delivered: int | None,
+    progress: Callable[[FoodWorld, float], None] | None,
+) -> float:
+    """Watches the robots' control threads; returns the wall seconds they ran."""
+    t0 = time.monotonic()
+    next_report = 1.0
+    while not _finished(time.monotonic() - t0, duration_s, until_delivered, world, robots):
+        elapsed = time.monotonic() - t0
+        if progress is not None and elapsed >= next_report:
+            progress(world, elapsed)
+            next_report += 1.0
+        time.sleep(0.05)
+    return time.monotonic() - t0
+
+
+def _run_lockstep(
+    robots: list[SimulatedRobot],
+    world: FoodWorld,
+    dt: float,
+    duration_s: float | None,
+    until_delivered: int | None,
+    progress: Callable[[FoodWorld, float], None] | None,
+) -> float:
+    """Alternates ``dt`` of physics on every MCU with one control step of every robot, in robot
+    order; returns the simulated seconds run."""
+    steps = 0
+    next_report = 1.0
+    while not _finished(steps * dt, duration_s, until_delivered, world, robots):
+        if progress is not None and steps * dt >= next_report - 1e-9:
+            progress(world, steps * dt)
+            next_report += 1.0
+        for r in robots:
+            r.advance(dt)
+        for r in robots:
+            r.control_step()
+        steps += 1
+    return steps * dt
+
+
 def run_simulated_swarm(
     url: str | None,
     tokens: Mapping[str, str],
@@ -280,6 +370,7 @@ def run_simulated_swarm(
     seed: int = 0,
     esp32: Mapping[str, Any] | None = None,
     progress: Callable[[FoodWorld, float], None] | None = None,
+    realtime: bool = True,
 ) -> SwarmResult:
     """Runs one simulated robot per entry of ``tokens`` against Mission Control at ``url``.
 
@@ -294,6 +385,12 @@ def run_simulated_swarm(
         seed: start headings, MCU noise.
         esp32: overrides of the :class:`~stigmax.robot.esp32_sim.SimulatedEsp32` arguments.
         progress: called about once a second with the world and the elapsed seconds.
+        realtime: True: each robot's loop runs on its own thread every ``dt`` of the wall clock,
+            and ``duration_s`` and ``progress`` count wall seconds. False (lockstep): the calling
+            thread runs ``dt`` of physics on every MCU, then one control step of every robot, and
+            so on; ``duration_s`` and ``progress`` count simulated seconds, so every robot takes
+            exactly ``duration_s / dt`` steps whatever the machine's speed or load. Mission
+            Control still ticks on its own (wall) clock.
     """
     if duration_s is None and until_delivered is None:
         raise ValueError("give duration_s or until_delivered, or the swarm would never stop")
@@ -307,34 +404,29 @@ def run_simulated_swarm(
     robots = [
         SimulatedRobot(
             rid, tok, url, policy_factory(i), params, world, layout, poses[i],
-            loop=loop, seed=seed + i, esp32=esp32,
+            loop=loop, seed=seed + i, esp32=esp32, realtime=realtime,
         )
         for i, (rid, tok) in enumerate(tokens.items())
     ]  # fmt: skip
     started: list[SimulatedRobot] = []
-    t0 = time.monotonic()
+    seconds = sim_seconds = 0.0
     try:
         for r in robots:
             r.start()
             started.append(r)
         t0 = time.monotonic()
-        next_report = t0 + 1.0
-        while True:
-            now = time.monotonic()
-            if duration_s is not None and now - t0 >= duration_s:
-                break
-            if until_delivered is not None and world.delivered >= until_delivered:
-                break
-            if all(r.stats.error for r in started):
-                break
-            if progress is not None and now >= next_report:
-                progress(world, now - t0)
-                next_report += 1.0
-            time.sleep(0.05)
-        seconds = time.monotonic() - t0
+        if realtime:
+            seconds = _run_realtime(started, world, duration_s, until_delivered, progress)
+        else:
+            sim_seconds = _run_lockstep(
+                started, world, params.dt, duration_s, until_delivered, progress
+            )
+            seconds = time.monotonic() - t0
     finally:
         stats = [r.stop() for r in started]
         if loop is not None:
             loop.close()
+    if realtime:
+        sim_seconds = max((r.mcu.sim_time for r in started), default=0.0)
     stats += [r.stats for r in robots if r not in started]
-    return SwarmResult(world.delivered, world.pickups, world.total, seconds, stats)
+    return SwarmResult(world.delivered, world.pickups, world.total, seconds, stats, sim_seconds)

@@ -1,17 +1,9 @@
 """The physical world behind simulated robots: food items, the nest and obstacles, shared by all.
 
-On a real robot the food detector is a camera and the gripper a servo; a simulated robot needs
-something that knows where the items are, lets only one robot take each, and counts deliveries.
-:class:`FoodWorld` is that: one instance shared by every :class:`~stigmax.robot.esp32_sim.SimulatedEsp32`
-(as their gripper) and every simulated camera (:meth:`FoodWorld.camera`) of a swarm, so two robots
-cannot pick up the same item and every delivery is counted once. It follows the simulator's rules:
-an item within ``pickup_radius`` can be taken, an item released inside the nest is delivered for
-good and one released elsewhere drops where the robot stands; the camera reports the nearest item
-on the ground within ``sense_radius`` and how many it sees, like ``foraging-v0``'s food features.
-
-:meth:`FoodWorld.from_env` lays the items and obstacles out exactly as a ``foraging-v0`` reset
-does (the same key gives the same layout), scaled to the robots' arena. It is thread-safe (one lock):
-each simulated MCU runs on its own thread.
+:class:`FoodWorld` is every simulated MCU's gripper and every simulated camera of a swarm, so each
+item is taken once and each delivery counted once (thread-safe); :class:`Layout` is an arena in the
+robots' metres, :meth:`Layout.from_env` a ``foraging-v0`` reset's layout scaled. See
+``docs/robot.md``.
 """
 
 from __future__ import annotations
