@@ -6,7 +6,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -14,9 +13,9 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
+from stigmax.core.scene import Scene
 from stigmax.render import frames as F
 from stigmax.render.frames import render_frame
-from stigmax.render.scene import Scene
 from stigmax.render.video import write_video
 
 
@@ -181,10 +180,11 @@ def test_bad_scenes_raise() -> None:
         render_frame(_scene(field=np.zeros((1, 1, 2, 2))))
 
 
-def test_frame_is_fast() -> None:
+def _busy_scene() -> Scene:
+    """The 20 m foraging arena at its busiest: a full field, 100 agents, items, nest, obstacle, text."""
     rng = np.random.default_rng(0)
     n = 100
-    scene = _scene(
+    return _scene(
         width=20.0,
         height=20.0,
         agent_radius=0.2,
@@ -192,17 +192,29 @@ def test_frame_is_fast() -> None:
         items=rng.random((36, 2)) * 20,
         nest=(10.0, 10.0, 1.5),
         circles=np.array([[5.0, 5.0, 1.0]]),
-        title="speed",
+        title="busy",
         lines=["a", "b"],
         **_agents(list(map(tuple, rng.random((n, 2)) * 20)), agent_heading=rng.random(n)),
     )
-    render_frame(scene)
-    start = time.perf_counter()
-    for _ in range(10):
-        render_frame(scene)
-    per_frame = (time.perf_counter() - start) / 10
-    # Loose bound (shared CI machines): ~5-10 ms is typical, 500-frame videos need well under 100.
-    assert per_frame < 0.1, f"{per_frame * 1e3:.1f} ms per frame"
+
+
+def test_busy_frame_draws_every_layer_deterministically() -> None:
+    """The scene benchmarks/bench_render.py times: every layer lands, the same way every time."""
+    scene = _busy_scene()
+    field_before = scene.field.copy()
+    frame = render_frame(scene)
+    assert frame.shape == (512, 512, 3) and frame.dtype == np.uint8
+    np.testing.assert_array_equal(frame, render_frame(scene))
+    np.testing.assert_array_equal(scene.field, field_before)  # the scene is not touched
+
+    def count(colour: tuple[int, int, int]) -> int:
+        return int(np.all(frame == np.asarray(colour, np.uint8), axis=-1).sum())
+
+    for colour in (F.AGENT_IDLE, F.HEADING_COLOUR, F.ITEM_COLOUR, F.NEST_COLOUR, F.OBSTACLE_FILL):
+        assert count(colour) > 0, colour
+    assert frame.mean() > np.mean(F.BACKGROUND) + 20  # the field brightens the whole arena
+    assert (_pixel(frame, 5.0, 5.0, scene) == F.OBSTACLE_FILL).all()
+    assert (_pixel(frame, 10.0 + 1.45, 10.0, scene) == F.NEST_COLOUR).all()
 
 
 # ---------------------------------------------------------------------------- video
@@ -316,13 +328,20 @@ def test_viewer_pause_resume_and_escape(viewer: Any) -> None:
     _post_key(viewer, "K_SPACE")
     _post_key(viewer, "K_SPACE")
     assert viewer.show(frame) and not viewer.paused
-    # Paused: show() blocks until space comes again (posted from another thread here).
+    # Paused: show() waits until space comes again (posted from another thread here), so it
+    # cannot return before that key was posted, however fast or slow the machine is.
     _post_key(viewer, "K_SPACE")
-    timer = threading.Timer(0.3, _post_key, (viewer, "K_SPACE"))
-    start = time.perf_counter()
+    resumed = threading.Event()
+
+    def resume() -> None:
+        resumed.set()
+        _post_key(viewer, "K_SPACE")
+
+    timer = threading.Timer(0.1, resume)
     timer.start()
     assert viewer.show(frame)
-    assert time.perf_counter() - start >= 0.25
+    assert resumed.is_set() and not viewer.paused
+    timer.join()
     _post_key(viewer, "K_ESCAPE")
     assert not viewer.show(frame)
 

@@ -5,9 +5,11 @@ operator's laptop. Each of the 12 robots runs the real stack: :class:`RobotRunti
 :class:`SerialLink` over a real pseudo-terminal to its own simulated ESP32, and a
 :class:`MissionLink` over a real WebSocket. Ten run the scripted ant rules and must bring food
 home; two run an ONNX export of a (random-weight) recurrent actor, so the exported-policy path
-drives a robot in the same swarm. Half-way through, Mission Control is killed with SIGKILL and
-restarted on the same port and data directory: the robots reconnect, and at the end every deposit
-a robot sent is in the server's log exactly once (nothing acknowledged, or sent, is lost).
+drives a robot in the same swarm. The swarm runs in lockstep simulated time (every robot steps
+once per 0.1 s of simulated physics, however loaded the machine is); after 6 simulated seconds
+Mission Control is killed with SIGKILL, the robots carry on without it for 2 simulated seconds, and
+it is restarted on the same port and data directory: the robots reconnect, and at the end every
+deposit a robot sent is in the server's log exactly once (nothing acknowledged, or sent, is lost).
 """
 
 from __future__ import annotations
@@ -148,10 +150,11 @@ def test_simulated_swarm_forages_through_mission_control_and_survives_its_crash(
     crash: dict[str, float] = {}
 
     def progress(world: object, seconds: float) -> None:
-        # At ~6 s: kill -9, then restart on the same port and data directory.
+        # Simulated seconds: kill -9 at 6 s, restart on the same port and data directory at 8 s.
         if "killed" not in crash and seconds >= 6.0:
             server.kill9()
             crash["killed"] = seconds
+        elif "killed" in crash and "restarted" not in crash and seconds >= 8.0:
             server.start()
             crash["restarted"] = seconds
 
@@ -165,15 +168,20 @@ def test_simulated_swarm_forages_through_mission_control_and_survives_its_crash(
         until_delivered=4,
         seed=0,
         progress=progress,
+        realtime=False,
     )
     print(result.summary(), crash)
     assert not result.errors, result.errors
-    assert "killed" in crash, f"the run ended before the crash: {result.summary()}"
+    assert "restarted" in crash, f"the run ended before the restart: {result.summary()}"
     assert result.delivered >= 4, result.summary()
+    steps = round(result.sim_seconds / DT)
+    assert steps > 80  # past the restart at 8 s
     for r in result.robots:
-        assert r.acted > 0.5 * r.steps > 0, (r.robot_id, r.acted, r.steps)
+        # Lockstep: every robot stepped once per 0.1 simulated s, each time on fresh telemetry
+        # (10 physics ticks at 100 Hz), whatever the machine's load.
+        assert r.steps == r.acted == steps and r.stale_steps == 0, (r.robot_id, r)
+        assert r.mcu["ticks"] == 10 * steps, r.mcu
         assert r.serial["crc_errors"] == 0 and r.serial["failed"] == 0, r.serial
-        assert r.mcu["ticks"] > 0
     ants = [r for r in result.robots if r.robot_id.startswith("ant")]
     assert sum(r.deposits for r in ants) > 0  # the rules lay trails while carrying
     assert max(r.max_pheromone for r in result.robots) > 0.0  # patches carried the field back
@@ -196,17 +204,41 @@ def test_simulated_swarm_forages_through_mission_control_and_survives_its_crash(
     assert os.path.getsize(data / "mission.sqlite") > 0
 
 
-def test_the_robot_stack_imports_without_jax() -> None:
-    """A robot's Raspberry Pi runs the runtime, the links and the CLI without the simulator."""
+ROBOT_MODULES = [
+    "stigmax",
+    *(
+        f"stigmax.robot.{m}"
+        for m in (
+            "framing", "mcu_protocol", "serial_link", "esp32_sim", "sim_params", "observation",
+            "motion", "policies", "runtime", "mission_link", "world", "swarm", "cli",
+        )
+    ),
+    "stigmax.mission.client",
+]  # fmt: skip
+
+
+def _first_import_of_jax(modules: list[str]) -> None:
+    """Imports ``modules`` in order in a fresh interpreter; fails naming the first that pulls in
+    JAX (or flax, optax)."""
     code = (
-        "import sys\n"
-        "import stigmax, stigmax.cli, stigmax.robot.cli, stigmax.robot.runtime\n"
-        "import stigmax.robot.serial_link, stigmax.robot.mission_link, stigmax.robot.swarm\n"
-        "import stigmax.robot.world, stigmax.robot.esp32_sim, stigmax.mission.client\n"
-        "heavy = sorted(m for m in ('jax', 'flax', 'optax') if m in sys.modules)\n"
-        "assert not heavy, heavy\n"
+        "import importlib, sys\n"
+        f"for name in {modules!r}:\n"
+        "    importlib.import_module(name)\n"
+        "    heavy = sorted(m for m in ('jax', 'flax', 'optax') if m in sys.modules)\n"
+        "    assert not heavy, f'importing {name} imported {heavy}'\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr.strip().splitlines()[-1]
+
+
+def test_the_robot_stack_imports_without_jax() -> None:
+    """A robot's Raspberry Pi runs the runtime, the links and the simulators without JAX."""
+    _first_import_of_jax(ROBOT_MODULES)
+
+
+def test_the_cli_entry_point_imports_without_jax() -> None:
+    """``stigmax robot`` starts through ``stigmax.cli``, so it must not import JAX either."""
+    _first_import_of_jax([*ROBOT_MODULES, "stigmax.cli"])
 
 
 def test_policy_factories_give_every_robot_its_own_memory(tmp_path: Path) -> None:

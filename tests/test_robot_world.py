@@ -68,7 +68,22 @@ def foraging() -> Foraging:
     env = stigmax.make("foraging-v0")
     env.reset_env = jax.jit(env.reset_env)
     obs, state = env.reset_env(jax.random.PRNGKey(0), env.default_params)
-    return Foraging(env, jax.jit(env._observe), np.asarray(obs), state)
+    return Foraging(env, jax.jit(_noiseless_observe(env)), np.asarray(obs), state)
+
+
+def _noiseless_observe(env: Any) -> Callable[..., Any]:
+    """``(state, params) -> (obs, food_distance)``, the env's noise-free observation.
+
+    The method ``ForagingEnv._observe`` became the function ``foraging.observation.observe``
+    when the scenario was split into a package; either is accepted.
+    """
+    unwrapped = getattr(env, "unwrapped", env)
+    method = getattr(unwrapped, "_observe", None)
+    if method is not None:
+        return method
+    from stigmax.scenarios.foraging.observation import observe
+
+    return lambda state, params: observe(state, params, unwrapped.config, unwrapped._method)
 
 
 # ------------------------------------------------------------------------------------ FoodWorld

@@ -44,11 +44,16 @@ def raw_frame(body: str | bytes) -> bytes:
 
 
 class FakeClock:
+    """Simulated seconds; ``advance`` doubles as the link's ``sleep`` so waits cost no wall time."""
+
     def __init__(self) -> None:
         self.now = 100.0
 
     def __call__(self) -> float:
         return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
 
 
 # ------------------------------------------------------------------------------------------ codec
@@ -516,9 +521,18 @@ class FakePort:
 
 
 def make_link(**kw: Any) -> tuple[SerialLink, FakePort, McuProtocol]:
+    """A link on a simulated clock: each empty read advances it by the port's 1 ms timeout."""
+    clock = kw.pop("clock", FakeClock())
     mcu = McuProtocol(hello={"ang": [0.0]})
     port = FakePort(mcu, in_waiting=kw.pop("in_waiting", True))
-    link = SerialLink(port, initial_seq=kw.pop("initial_seq", 10), ack_timeout=0.01, **kw)
+    link = SerialLink(
+        port,
+        initial_seq=kw.pop("initial_seq", 10),
+        ack_timeout=0.01,
+        clock=clock,
+        sleep=clock.advance,
+        **kw,
+    )
     return link, port, mcu
 
 
@@ -539,7 +553,8 @@ def test_link_grip_is_acked_resent_with_its_seq_and_applied_once() -> None:
     calls: list[bool] = []
     mcu = McuProtocol(hello={"ang": [0.0], "grip": True}, on_grip=calls.append)
     port = FakePort(mcu)
-    link = SerialLink(port, initial_seq=10, ack_timeout=0.01)
+    clock = FakeClock()
+    link = SerialLink(port, initial_seq=10, ack_timeout=0.01, clock=clock, sleep=clock.advance)
     assert link.grip(True) and mcu.gripper_closed and calls == [True]
     assert port.written == [{"seq": 10, "t": "grip", "close": True}]
     port.drop_writes = 1  # the first try is lost: resent with the same seq, applied once
@@ -563,15 +578,23 @@ def test_link_resends_at_once_on_nak_with_the_same_seq() -> None:
     assert mcu.stats["applied"] == 1
 
 
-def test_link_times_out_resends_and_gives_up() -> None:
-    link, port, _ = make_link(retries=2)
+@pytest.mark.parametrize("in_waiting", [True, False])
+def test_link_times_out_resends_and_gives_up(in_waiting: bool) -> None:
+    clock = FakeClock()
+    link, port, _ = make_link(retries=2, clock=clock, in_waiting=in_waiting)
     port.drop_writes = 99
+    t0 = clock.now
     assert not link.send_command(0.2, 0.2)
     s = link.stats
     assert (s["sent"], s["resent"], s["timeouts"], s["failed"], s["acked"]) == (3, 2, 3, 1, 0)
+    # Three tries, each given up once ack_timeout (10 ms) of the link's clock had passed, waiting
+    # in steps of the port's 1 ms read timeout: 30 ms of simulated time, none of the wall's.
+    assert clock.now - t0 == pytest.approx(3 * 0.01, abs=3 * 0.001 + 1e-9)
     port.drop_writes = 1
+    t1 = clock.now
     assert link.ping()  # the next request carries a new seq and still works
     assert [w["seq"] for w in port.written] == [10, 10, 10, 11, 11]
+    assert clock.now - t1 == pytest.approx(0.01, abs=0.001 + 1e-9)  # one timeout, then the ack
 
 
 def test_link_ignores_stale_and_duplicate_acks() -> None:
@@ -744,24 +767,34 @@ def test_sim_rejects_bad_parameters() -> None:
 # ---------------------------------------------------------------------- end to end over a pty
 
 
+WAIT_S = 10.0
+"""Hang guard for frames that must arrive over the pty; nothing asserts how long they take."""
+
+
 def wait_for(
-    link: SerialLink, pred: Callable[[dict[str, Any]], bool], timeout: float = 1.0
+    link: SerialLink, pred: Callable[[dict[str, Any]], bool], timeout: float = WAIT_S
 ) -> dict[str, Any] | None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        for f in link.poll():
-            if pred(f):
-                return f
-        time.sleep(0.005)
-    return None
+    """The first frame ``pred`` accepts among those the link reads, or None after ``timeout``."""
+    found: list[dict[str, Any]] = []
+
+    def seen() -> bool:
+        found.extend(f for f in link.poll() if pred(f))
+        return bool(found)
+
+    return found[0] if link.wait(seen, timeout) else None
 
 
 def is_state(f: dict[str, Any]) -> bool:
     return f["t"] == "state"
 
 
+def stepped_sim(**kw: Any) -> SimulatedEsp32:
+    """A simulated ESP32 whose thread only serves the pty: time passes when the test says so."""
+    return SimulatedEsp32(realtime=False, **kw)
+
+
 def test_pty_command_moves_the_robot_and_encoders_agree() -> None:
-    with SimulatedEsp32(arena=(3.0, 2.0), start_pose=(0.5, 1.0, 0.0)) as sim:
+    with stepped_sim(arena=(3.0, 2.0), start_pose=(0.5, 1.0, 0.0)) as sim:
         with open_link(sim.port, initial_seq=SEQ_MAX - 1) as link:  # also crosses the seq wrap
             assert link.ping()
             hello = wait_for(link, lambda f: f["t"] == "hello")
@@ -770,43 +803,41 @@ def test_pty_command_moves_the_robot_and_encoders_agree() -> None:
             )
             assert hello["tpr"] == 360 and hello["wr"] == 0.02 and hello["wd_ms"] == 500
             x0 = sim.pose[0]
-            assert link.send_command(0.2, 0.2)
-            t_start = time.monotonic()
-            while time.monotonic() - t_start < 0.5:
-                time.sleep(0.1)
+            for _ in range(5):  # 0.5 simulated s at 0.2 m/s, a command every 0.1 s
                 assert link.send_command(0.2, 0.2)
-                link.poll()
+                assert sim.advance(0.1) == 10
             assert link.stop()
-            elapsed = time.monotonic() - t_start
             assert link.next_seq < 20  # wrapped past SEQ_MAX
             x, y, heading = sim.pose
-            assert x - x0 == pytest.approx(0.2 * elapsed, abs=0.03)
+            assert x - x0 == pytest.approx(0.2 * 0.5, abs=1e-9)
             assert y == pytest.approx(1.0) and heading == pytest.approx(0.0)
+            assert sim.sim_time == pytest.approx(0.5)
             wheel_travel = (x - x0) / (2 * math.pi * 0.02) * 360
             enc_l, enc_r = sim.encoders
-            assert enc_l == enc_r and abs(enc_l - wheel_travel) <= 1.0
-            state = wait_for(link, lambda f: is_state(f) and f["enc_l"] == enc_l)
-            assert state is not None and state["enc_r"] == enc_r and not state["wd"]
-            assert sim.wheel_speeds == (0.0, 0.0)
+            assert enc_l == enc_r == math.floor(wheel_travel)
+            # Stopped: the next telemetry reports the same counts, no watchdog, and no motion.
+            sim.advance(0.05)
+            state = wait_for(link, lambda f: is_state(f) and f["ms"] == 550)
+            assert state is not None and (state["enc_l"], state["enc_r"]) == (enc_l, enc_r)
+            assert not state["wd"] and sim.wheel_speeds == (0.0, 0.0) and sim.pose[0] == x
             assert link.stats["crc_errors"] == 0 and link.stats["failed"] == 0
 
 
 def test_pty_corrupted_frames_are_counted_and_telemetry_continues() -> None:
-    with SimulatedEsp32() as sim, open_link(sim.port) as link:
+    with stepped_sim() as sim, open_link(sim.port) as link:
+        sim.advance(0.01)  # the first tick sends a state
         assert wait_for(link, is_state) is not None
         before = link.stats["crc_errors"]
         sim.corrupt_next(3)
-        end = time.monotonic() + 2.0
-        while time.monotonic() < end and link.stats["crc_errors"] - before < 3:
-            link.poll()
-            time.sleep(0.01)
+        sim.advance(0.5)  # ten states at 20 Hz: the first three corrupted
+        assert wait_for(link, lambda f: is_state(f) and f["ms"] == 500) is not None
         assert link.stats["crc_errors"] - before == 3 and sim.stats["corrupted"] == 3
-        for _ in range(3):  # later telemetry still decodes
-            assert wait_for(link, is_state) is not None
+        sim.advance(0.15)  # later telemetry still decodes
+        assert wait_for(link, lambda f: is_state(f) and f["ms"] == 650) is not None
         assert link.stats["crc_errors"] - before == 3
-    # A corrupted ack is recovered by the resend; the command still lands once. (Telemetry every
-    # 5 s, so the next outgoing frame is surely the ack.)
-    with SimulatedEsp32(telemetry_hz=0.2) as sim, open_link(sim.port) as link:
+    # A corrupted ack is recovered by the resend; the command still lands once. (Simulated time
+    # stands still, so no telemetry: the next outgoing frame is surely the ack.)
+    with stepped_sim() as sim, open_link(sim.port) as link:
         assert link.ping()
         before = link.stats
         sim.corrupt_next(1)
@@ -820,7 +851,7 @@ def test_pty_corrupted_frames_are_counted_and_telemetry_continues() -> None:
 
 
 def test_pty_dropped_frames_make_the_host_resend() -> None:
-    with SimulatedEsp32() as sim, open_link(sim.port) as link:
+    with stepped_sim() as sim, open_link(sim.port) as link:
         sim.drop_next(2)
         assert link.send_command(0.15, -0.15)
         s = link.stats
@@ -834,37 +865,67 @@ def test_pty_dropped_frames_make_the_host_resend() -> None:
 
 
 def test_pty_watchdog_stops_a_silent_host() -> None:
-    with SimulatedEsp32(arena=(3.0, 2.0), start_pose=(0.5, 1.0, 0.0)) as sim:
+    with stepped_sim(arena=(3.0, 2.0), start_pose=(0.5, 1.0, 0.0)) as sim:
         with open_link(sim.port) as link:
-            assert link.send_command(0.2, 0.2)
-            t_cmd = time.monotonic()
-            assert wait_for(link, lambda f: is_state(f) and not f["wd"]) is not None
-            stopped = wait_for(link, lambda f: is_state(f) and f["wd"], timeout=2.0)
-            t_wd = time.monotonic()
-            assert stopped is not None
-            assert 0.45 <= t_wd - t_cmd <= 0.5 + 0.25
-            assert sim.wheel_speeds == (0.0, 0.0)
+            assert link.send_command(0.2, 0.2)  # applied at simulated time 0
+            sim.advance(0.49)  # 490 ms of host silence: still driving
+            assert not sim.protocol.watchdog_tripped and sim.wheel_speeds == (0.2, 0.2)
+            assert wait_for(link, lambda f: is_state(f) and f["ms"] == 450 and not f["wd"])
+            sim.advance(0.01)  # the 500 ms tick (watchdog_s = 0.5): the motors stop on it
+            assert sim.protocol.watchdog_tripped and sim.wheel_speeds == (0.0, 0.0)
+            assert sim.stats["watchdog_trips"] == 1
+            stopped = wait_for(link, lambda f: is_state(f) and f["wd"])
+            assert stopped is not None and stopped["ms"] == 500
+            # It moved on ticks 1..49 (10 ms each) and stood still on the 50th.
             x_stop = sim.pose[0]
-            time.sleep(0.1)
-            assert sim.pose[0] == x_stop
-            assert x_stop - 0.5 == pytest.approx(0.2 * 0.5, abs=0.02)
+            assert x_stop - 0.5 == pytest.approx(0.2 * 0.49, abs=1e-9)
+            sim.advance(1.0)
+            assert sim.pose[0] == x_stop and sim.stats["watchdog_trips"] == 1
             # The next command releases the motors.
             assert link.send_command(0.1, 0.1)
-            assert wait_for(link, lambda f: is_state(f) and not f["wd"]) is not None
+            assert not sim.protocol.watchdog_tripped and sim.wheel_speeds == (0.1, 0.1)
+            sim.advance(0.05)
+            assert wait_for(link, lambda f: is_state(f) and f["ms"] == 1550 and not f["wd"])
+            assert sim.pose[0] == pytest.approx(x_stop + 0.1 * 0.05, abs=1e-9)
             assert link.stop()
 
 
+def test_sim_realtime_ticks_follow_its_clock() -> None:
+    """The real-time thread runs the ticks its clock says are due, catching up at most 10."""
+    clock = FakeClock()
+    tick = 1 / 64  # a binary fraction: the fake clock's sums are exact
+    with SimulatedEsp32(physics_hz=64, telemetry_hz=16, clock=clock) as sim:
+        assert wait_for_ticks(sim, 0)  # the clock stands still: so does the physics
+        clock.advance(5 * tick)
+        assert wait_for_ticks(sim, 5) and sim.sim_time == 5 * tick
+        clock.advance(1.0)  # 64 ticks due: ten are run, then the schedule restarts from now
+        assert wait_for_ticks(sim, 15) and sim.stats["overruns"] == 1
+        clock.advance(2 * tick)
+        assert wait_for_ticks(sim, 17) and sim.stats["overruns"] == 1
+
+
+def wait_for_ticks(sim: SimulatedEsp32, n: int) -> bool:
+    """Whether the thread reaches ``n`` ticks (and no more within a short grace) in WAIT_S."""
+    end = time.monotonic() + WAIT_S
+    while sim.stats["ticks"] < n and time.monotonic() < end:
+        time.sleep(0.002)
+    time.sleep(0.05)  # nothing more is due: it must not run further ticks
+    return sim.stats["ticks"] == n
+
+
 def test_pty_tof_against_a_wall_at_a_known_distance() -> None:
-    with SimulatedEsp32(arena=(1.8, 2.0), start_pose=(1.0, 1.0, 0.0)) as sim:
+    with stepped_sim(arena=(1.8, 2.0), start_pose=(1.0, 1.0, 0.0)) as sim:
         with open_link(sim.port) as link:
+            sim.advance(0.01)
             state = wait_for(link, is_state)
             assert state is not None
             expected = [1 / math.sin(math.pi / 3), 0.8 / math.cos(math.pi / 6), 0.8]
             expected += expected[1::-1]
             assert state["tof"] == pytest.approx(expected, abs=1e-3)
             assert state["tof"] == pytest.approx(sim.scan(), abs=1e-9)
-    with SimulatedEsp32(arena=(6.0, 6.0), start_pose=(3.0, 3.0, math.pi / 2)) as sim:
+    with stepped_sim(arena=(6.0, 6.0), start_pose=(3.0, 3.0, math.pi / 2)) as sim:
         with open_link(sim.port) as link:
+            sim.advance(0.01)
             state = wait_for(link, is_state)
             assert state is not None and state["tof"] == [2.0] * 5  # no echo within range
 
@@ -898,10 +959,12 @@ class FakeGripper:
             return len(self.grabs), len(self.releases)
 
 
-def next_state(link: SerialLink) -> dict[str, Any] | None:
-    """The first ``state`` sent after the last ack: frames already read may predate it."""
+def next_state(link: SerialLink, sim: SimulatedEsp32) -> dict[str, Any] | None:
+    """The ``state`` the next 50 simulated ms end with (frames already read predate it)."""
     link.poll()
-    return wait_for(link, is_state)
+    sim.advance(0.05)
+    want = sim.last_state_seq
+    return wait_for(link, lambda f: is_state(f) and f["seq"] == want)
 
 
 def grip_frame(seq: int, close: bool) -> bytes:
@@ -931,46 +994,47 @@ def test_sim_gripper_grabs_and_releases_once_per_seq() -> None:
 
 def test_pty_gripper_grabs_and_releases_at_the_true_pose() -> None:
     world = FakeGripper()
-    with SimulatedEsp32(start_pose=(0.6, 0.8, 0.0), gripper=world) as sim:
+    with stepped_sim(start_pose=(0.6, 0.8, 0.0), gripper=world) as sim:
         with open_link(sim.port) as link:
             assert link.ping()
             hello = wait_for(link, lambda f: f["t"] == "hello")
             assert hello is not None and hello["grip"] is True
-            state = wait_for(link, is_state)
+            state = next_state(link, sim)
             assert state is not None and state["hold"] is False
             assert link.grip(True)
-            assert world.grabs == [pytest.approx(sim.pose[:2])] and sim.holding
-            state = next_state(link)
+            assert world.grabs == [pytest.approx((0.6, 0.8))] and sim.holding
+            state = next_state(link, sim)
             assert state is not None and state["hold"] is True
-            # Carry it somewhere else, stop, and release it there.
+            # Carry it 0.2 m/s x 0.15 s further, stop, and release it there.
             for _ in range(3):
                 assert link.send_command(0.2, 0.2)
-                time.sleep(0.05)
+                sim.advance(0.05)
             assert link.stop()
             assert link.grip(False)
             (released,) = world.releases
-            assert released == pytest.approx(sim.pose[:2]) and released[0] > 0.6 + 0.01
-            assert released[1] == pytest.approx(0.8)
-            state = next_state(link)
+            assert released == pytest.approx(sim.pose[:2])
+            assert released == pytest.approx((0.6 + 0.2 * 0.15, 0.8), abs=1e-9)
+            state = next_state(link, sim)
             assert state is not None and state["hold"] is False and not sim.holding
             assert world.calls() == (1, 1) and link.stats["failed"] == 0
 
 
 def test_pty_gripper_close_on_nothing_then_retry() -> None:
     world = FakeGripper(reach=False)
-    with SimulatedEsp32(gripper=world) as sim, open_link(sim.port) as link:
+    with stepped_sim(gripper=world) as sim, open_link(sim.port) as link:
         assert link.grip(True)
         assert world.calls() == (1, 0) and sim.gripper_closed and not sim.holding
-        state = next_state(link)
+        state = next_state(link, sim)
         assert state is not None and state["hold"] is False
         world.reach = True  # an item came into reach: closing again (a new seq) re-tries
         assert link.grip(True)
         assert world.calls() == (2, 0) and sim.holding
-        state = next_state(link)
+        state = next_state(link, sim)
         assert state is not None and state["hold"] is True
-    # A corrupted ack makes the host resend the same seq: the grab still happens once.
+    # A corrupted ack makes the host resend the same seq: the grab still happens once. (No
+    # simulated time passes, so no telemetry: the corrupted frame is surely the ack.)
     world = FakeGripper()
-    with SimulatedEsp32(telemetry_hz=0.2, gripper=world) as sim, open_link(sim.port) as link:
+    with stepped_sim(gripper=world) as sim, open_link(sim.port) as link:
         assert link.ping()
         sim.corrupt_next(1)
         assert link.grip(True)
@@ -979,10 +1043,10 @@ def test_pty_gripper_close_on_nothing_then_retry() -> None:
 
 
 def test_pty_without_gripper_sends_neither_grip_nor_hold() -> None:
-    with SimulatedEsp32() as sim, open_link(sim.port) as link:
+    with stepped_sim() as sim, open_link(sim.port) as link:
         assert link.ping()
         hello = wait_for(link, lambda f: f["t"] == "hello")
         assert hello is not None and "grip" not in hello
         assert link.grip(True)  # acked and ignored
-        state = next_state(link)
+        state = next_state(link, sim)
         assert state is not None and "hold" not in state and not sim.holding
