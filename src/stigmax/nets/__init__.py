@@ -1,4 +1,6 @@
-"""Neural-network building blocks shared by every trainer (flax.linen)."""
+"""Neural-network building blocks shared by every trainer (flax.linen): :mod:`.layers`, :mod:`.conv`,
+:mod:`.graph`, :mod:`.recurrent`, :mod:`.heads`, the actors and critics of :mod:`.core`, and
+:mod:`.description` (an actor's architecture, as export reads it)."""
 
 from stigmax.nets.core import (
     DEFAULT_CNN_CHANNELS,
