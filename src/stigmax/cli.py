@@ -15,8 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-
-from stigmax.evaluation.summary import summarize
 from stigmax.fileio import atomic_write_text
 
 
@@ -97,6 +95,7 @@ def evaluate_policies(
 
     import stigmax
     from stigmax.evaluation.rollout import evaluate
+    from stigmax.evaluation.summary import summarize
 
     env = stigmax.make(env_id, **overrides)
     lead = env.default_metric  # the metric the printed summary line shows
