@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
 from stigmax.fileio import atomic_write_text
 
 
