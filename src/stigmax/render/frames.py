@@ -1,4 +1,4 @@
-"""Rasterises a :class:`~stigmax.render.scene.Scene` into an RGB frame, headless.
+"""Rasterises a :class:`~stigmax.core.scene.Scene` into an RGB frame, headless.
 
 Everything here is numpy plus Pillow's ``ImageDraw``: no display, no GPU, no scenario code. The field is
 composited at its own resolution and resized once, and shapes are drawn with Pillow's C rasteriser, so a
@@ -18,7 +18,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 if TYPE_CHECKING:  # read by attribute only, so frames never depend on how scenes are built
-    from stigmax.render.scene import Scene
+    from stigmax.core.scene import Scene
 
 # Colours (RGB). The field is blended additively over a dark background, so channel colours should be
 # bright and far apart in hue; agent colours are chosen to stay readable on top of either channel.
