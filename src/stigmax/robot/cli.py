@@ -97,7 +97,7 @@ def robot_params(base: SimParams, arena_size: float | None, dt: float) -> SimPar
 
 
 def _read_tokens(path: str) -> dict[str, str]:
-    from stigmax.mission.server import load_tokens
+    from stigmax.mission.config import load_tokens
 
     return dict(load_tokens(path))
 
