@@ -8,17 +8,14 @@ add theirs through the ``stigmax.algorithms`` entry-point group (see ``docs/exte
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
-import pkgutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any, Protocol, runtime_checkable
 
 import jax
 
 from stigmax.core.env import MultiAgentEnv
+from stigmax.core.registry import import_plugins
 
 Array = jax.Array
 
@@ -118,18 +115,7 @@ def load_algorithms() -> None:
         return
     _loaded = True
     try:
-        spec = importlib.util.find_spec(BUILTIN_PACKAGE)
-        assert spec is not None and spec.submodule_search_locations is not None
-        for info in sorted(pkgutil.iter_modules(spec.submodule_search_locations)):
-            importlib.import_module(f"{BUILTIN_PACKAGE}.{info.name}")
-        for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            try:
-                ep.load()
-            except Exception as e:
-                raise ImportError(
-                    f"algorithm entry point {ep.name!r} = {ep.value!r} (group "
-                    f"{ENTRY_POINT_GROUP!r}) failed to import: {type(e).__name__}: {e}"
-                ) from e
+        import_plugins(BUILTIN_PACKAGE, ENTRY_POINT_GROUP, "algorithm", packages_only=False)
     except BaseException:
         _loaded = False
         raise

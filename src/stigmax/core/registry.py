@@ -55,34 +55,43 @@ def register(env_id: str, entry_point: Callable[..., MultiAgentEnv], description
     _REGISTRY[env_id] = EnvSpec(env_id, entry_point, description)
 
 
+def import_plugins(package: str, group: str, kind: str, packages_only: bool) -> None:
+    """Imports the modules of the built-in ``package`` (its sub-packages only when
+    ``packages_only``), then every module named in the entry-point ``group`` of the installed
+    distributions. Found by name (``importlib``), not imported statically, so the caller stays
+    below what it discovers.
+
+    Raises:
+        ImportError: an entry point failed to import; the message names it, its ``kind`` and group
+            (nothing is hidden: a broken plugin must not silently vanish from ``stigmax list``).
+    """
+    spec_ = importlib.util.find_spec(package)
+    assert spec_ is not None and spec_.submodule_search_locations is not None
+    for info in sorted(pkgutil.iter_modules(spec_.submodule_search_locations)):
+        if info.ispkg or not packages_only:
+            importlib.import_module(f"{package}.{info.name}")
+    for ep in sorted(entry_points(group=group), key=lambda e: e.name):
+        try:
+            ep.load()
+        except Exception as e:
+            raise ImportError(
+                f"{kind} entry point {ep.name!r} = {ep.value!r} (group {group!r}) failed to "
+                f"import: {type(e).__name__}: {e}"
+            ) from e
+
+
 def load_scenarios() -> None:
     """Imports every scenario once: the built-in packages, then the installed entry points.
 
-    The built-ins are found by name (``importlib``), not imported statically, so this module stays
-    below the scenarios it discovers.
-
     Raises:
-        ImportError: a scenario module failed to import; the message names it (nothing is hidden:
-            a broken scenario must not silently vanish from ``stigmax list``).
+        ImportError: a scenario module failed to import (named in the message).
     """
     global _loaded
     if _loaded:
         return
     _loaded = True  # first, so a scenario that calls list_envs() while importing does not recurse
     try:
-        spec_ = importlib.util.find_spec(BUILTIN_PACKAGE)
-        assert spec_ is not None and spec_.submodule_search_locations is not None
-        for info in sorted(pkgutil.iter_modules(spec_.submodule_search_locations)):
-            if info.ispkg:
-                importlib.import_module(f"{BUILTIN_PACKAGE}.{info.name}")
-        for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            try:
-                ep.load()
-            except Exception as e:
-                raise ImportError(
-                    f"scenario entry point {ep.name!r} = {ep.value!r} (group {ENTRY_POINT_GROUP!r}) "
-                    f"failed to import: {type(e).__name__}: {e}"
-                ) from e
+        import_plugins(BUILTIN_PACKAGE, ENTRY_POINT_GROUP, "scenario", packages_only=True)
     except BaseException:
         _loaded = False  # the next call tries again and raises the same error
         raise
