@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import jax
@@ -337,3 +338,9 @@ def test_min_boxes_draws_the_box_count_per_episode() -> None:
     np.testing.assert_array_equal(big, np.minimum(2, used))
     with pytest.raises(ValueError, match="min_boxes"):
         stigmax.make("boxes-v0", num_boxes=3, min_boxes=4)
+
+
+def test_the_class_docstring_example_runs() -> None:
+    """The spec's runnable example (the last part of BoxesEnv's docstring) runs as written."""
+    code = inspect.getdoc(BoxesEnv).split("```python\n")[1].split("```")[0]
+    exec(code, {})

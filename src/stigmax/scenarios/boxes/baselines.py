@@ -1,30 +1,8 @@
-"""The modular foraging controller of ``boxes-v0`` and its scripted and PSO modules.
+"""The modular foraging controller of ``boxes-v0`` (:class:`BoxesFSM`) and its modules.
 
-The document (section 3.2, fig. 2) splits foraging into phases: *searching* (a learned or PSO
-module), *gripping*, *waiting* (a big box needs a second robot), *transporting* (a learned module)
-and *release/return*. Only searching and transporting need intelligence; the other phases are
-scripted. :class:`BoxesFSM` is that controller, one finite-state machine per robot, with the two
-intelligent phases delegated to any :class:`~stigmax.core.policy.Policy` (scripted, PSO or a
-trained network), so the modules can be compared and swapped one at a time:
-
-* :class:`ScriptedSearch` (``boxes_search_scripted``): phototaxis, random wander in the dark,
-  Braitenberg obstacle avoidance.
-* :class:`PSOSearch` (``boxes_search_pso``): the document's PSO (section 3.4, eq. 8–9), with a
-  shared global best.
-* :class:`ScriptedTransport` (``boxes_transport_scripted``): P-control on the nest bearing, with
-  partner-keeping for big boxes.
-
-Registered swarms: ``boxes_scripted`` (scripted search + scripted transport), ``boxes_pso`` (PSO
-search + scripted transport) and ``boxes_fsm`` (``search=``, ``transport=``: a Policy or a module
-name or a trained run directory). The bare modules also work on the sub-task envs (``task =
-"search"`` / ``"transport"``).
-
-Every controller reads only its robot's own 31 features (:data:`stigmax.scenarios.boxes.OBS`), except
-PSO's global best, which is the one value the swarm shares. Wheel commands are ``(left, right)``
-fractions of ``v_max`` (the env's action): a forward speed ``f`` (fraction of ``v_max``) and a turn
-rate ``t`` (fraction of ``omega_max``, positive = left) become ``(f − d, f + d)`` with
-``d = t·omega_max·wheel_base / (2·v_max)``, the forward part shrunk first so a full turn is never
-clipped away (:func:`wheel_action`).
+Every controller reads only its robot's own 31 features, except PSO's shared global best, and
+answers ``(left, right)`` wheel fractions. The phases, the modules and the registered swarms:
+``docs/scenarios/boxes.md``.
 """
 
 from __future__ import annotations
@@ -39,7 +17,8 @@ import numpy as np
 from stigmax.core.env import MultiAgentEnv
 from stigmax.core.kinematics import wrap_angle
 from stigmax.core.policy import Policy, register_policy
-from stigmax.scenarios.boxes.env import LIGHT_ANGLES, NUM_OBS, OBS, BoxesEnv
+from stigmax.scenarios.boxes.env import BoxesEnv
+from stigmax.scenarios.boxes.types import LIGHT_ANGLES, NUM_OBS, OBS
 
 Array = jax.Array
 
