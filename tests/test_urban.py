@@ -3,6 +3,7 @@ block, wheel-torque energy, reward terms, coarse options, mission completion and
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import jax
@@ -550,3 +551,9 @@ def test_lane_cost_keeps_routes_off_lanes():
     assert abs(float(dp[0, 0])) < 1e-5 and float(dp[0, 1]) == pytest.approx(1.0)
     assert abs(float(dw[0, 0])) > 0.5  # leaves the lane
     assert 21.0 < float(lw[0]) < 4 * 21.0
+
+
+def test_the_class_docstring_example_runs() -> None:
+    """The spec's runnable example (the last part of UrbanEnv's docstring) runs as written."""
+    code = inspect.getdoc(UrbanEnv).split("```python\n")[1].split("```")[0]
+    exec(code, {})

@@ -1,34 +1,7 @@
 """Controllers for ``urban-v0`` (seeds/004): the hierarchical policy and the document's baselines.
 
-All of them act in the env's ``command`` mode (``(v, ω)`` as fractions of the limits) on each
-robot's own observation: the local block and, where a controller uses messages, the graph block
-of what reached the robot (:mod:`stigmax.scenarios.urban`).
-
-* :class:`UrbanHierarchical` (``urban_hier``): the document's architecture. A coarse module
-  (MAPPO, with or without the graph encoder, trained in ``coarse`` mode) picks an option (which
-  waypoint or quarter next, or hold); :func:`~stigmax.scenarios.urban.coarse_command` turns the
-  option into a coarse command; a refinement module (DDPG, trained in ``refine`` mode) reads the
-  local block with that command in its last two features and adds a correction:
-  ``a = a_coarse + refine_scale · δ``. Without a refinement module it is the coarse policy alone
-  (the "no refinement" ablation).
-* :class:`PriorityPlanner` (``urban_planner``): the document's rule-based baseline, a planner with
-  priorities and static avoidance: each robot follows the shortest path around the buildings to
-  its nearest remaining waypoint (the env's suggested command) and yields, stopping, to a
-  higher-priority robot (lower index) with work left whose delivered message places it close
-  ahead. It does not
-  avoid vehicles, pedestrians or lower-priority robots: only the static map and the priorities.
-* :class:`BDIAgent` (``urban_bdi``): a belief–desire–intention agent with hand-written goals.
-  Beliefs: its observation (pose, geodesic options, lidar, neighbours' messages). Desires, in
-  priority order: safety (nothing within ``danger`` m), delivery (reach every waypoint), energy
-  (cruise below top speed). Intentions: ``avoid`` (turn towards the freer side, slowly) while
-  the lidar sees something within ``caution`` m ahead; else ``deliver``, committed to the nearest
-  remaining waypoint until it stalls (the geodesic length has not shrunk by ``stall_progress`` m
-  in ``stall_steps`` steps), then ``replan``: the second-nearest waypoint (or a quarter of the
-  block when one is left) for ``replan_steps`` steps; once all are reached, ``hold``.
-* ``urban_nearest_option``: the coarse module that picks the nearest remaining waypoint (the
-  coarse command the refinement is trained under).
-* ``urban_nearest``: the suggested command alone (the coarse command of the nearest remaining
-  waypoint, no avoidance, no priorities): the coarse level's scripted reference.
+All act in the env's ``command`` mode on each robot's own observation (the local block, and the
+graph block where a controller uses messages). Their rules: ``docs/scenarios/urban.md``.
 """
 
 from __future__ import annotations
@@ -40,16 +13,9 @@ import jax.numpy as jnp
 
 from stigmax.core.env import MultiAgentEnv
 from stigmax.core.policy import Policy, register_policy
-from stigmax.scenarios.urban.env import (
-    NUM_MSG,
-    NUM_REGIONS,
-    UrbanEnv,
-    coarse_command,
-    local_features,
-    option_block,
-    refined,
-    scripted_option,
-)
+from stigmax.scenarios.urban.actions import coarse_command, option_block, refined, scripted_option
+from stigmax.scenarios.urban.env import UrbanEnv
+from stigmax.scenarios.urban.types import NUM_MSG, NUM_REGIONS, local_features
 
 Array = jax.Array
 
@@ -114,7 +80,12 @@ class NearestOption(_UrbanPolicy):
 
 
 class PriorityPlanner(_UrbanPolicy):
-    """The rule-based baseline (see the module docstring).
+    """``urban_planner``: the document's rule-based baseline, priorities and static avoidance.
+
+    Each robot follows the shortest path around the buildings to its nearest remaining waypoint
+    (the env's suggested command) and stops for a higher-priority robot (lower index) with work
+    left whose delivered message places it close ahead; vehicles, pedestrians and lower-priority
+    robots are not avoided.
 
     Args:
         env: an ``urban-v0`` env in ``command`` mode.
@@ -175,7 +146,12 @@ DELIVER, REPLAN = 0, 1
 
 
 class BDIAgent(_UrbanPolicy):
-    """The belief–desire–intention baseline (see the module docstring).
+    """``urban_bdi``: a belief–desire–intention agent with hand-written goals.
+
+    Desires in order: safety, delivery, energy. Intentions: ``avoid`` while the lidar sees
+    something within ``caution`` m ahead, else ``deliver`` to the nearest remaining waypoint
+    until it stalls, then ``replan`` to the second-nearest (or a quarter) for ``replan_steps``;
+    once all are reached, ``hold``.
 
     Args:
         env: an ``urban-v0`` env in ``command`` mode.
