@@ -5,6 +5,8 @@ Situations are built by editing a reset state; one jitted step (params traced) s
 
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,8 +45,9 @@ def spread(state: F.ForagingState) -> F.ForagingState:
 def test_observation_table_matches_features() -> None:
     assert F.NUM_OBS == 23 == len(F.OBS_FEATURES)
     assert ENV.observation_space().shape == (23,)
-    for i in range(23):
-        assert f"\n    {i} " in F.__doc__, f"feature {i} missing from the docstring table"
+    doc = F.ForagingEnv.__doc__
+    for i, name in enumerate(F.OBS_FEATURES):
+        assert re.search(rf"^\s+{i}\s+{name}\b", doc, re.M), f"feature {i} missing from the spec"
 
 
 def test_pickup_then_delivery(base_state: F.ForagingState) -> None:

@@ -1,21 +1,5 @@
-"""The rule-based ant swarm for ``foraging-v0``: classic stigmergic foraging from local observations.
-
-Each agent follows the rules of ant trail recruitment, reading only its own 23 features:
-
-1. **Avoid**: when a front proximity ray reads an obstacle or wall closer than ``avoid_distance`` of
-   its range, rotate toward the freer side.
-2. **Carry home**: a carrier steers along its odometry nest bearing and lays pheromone on every step,
-   so each delivery leaves a trail between food and nest.
-3. **Take visible food**: a searcher that senses food steers straight at it.
-4. **Follow trails outward**: a searcher that smells pheromone follows it *away from the nest* —
-   trails run between nest and food, so the outward end is where the food is. It steers to the antenna
-   whose reading, weighted toward the outward direction, is strongest, and turns outward first if it
-   faces the nest.
-5. **Wander**: otherwise a correlated random walk (mostly forward, sometimes veering).
-
-With the pheromone off, rule 4 never fires and the swarm is a set of independent random searchers
-with homing; the difference between the two is what stigmergy buys.
-"""
+"""The rule-based ant swarm for ``foraging-v0``: classic stigmergic trail laying and following from
+each agent's own 23 features (see ``docs/scenarios/foraging.md``)."""
 
 from __future__ import annotations
 
@@ -47,7 +31,17 @@ def steer(bearing: Array, fine: float = 0.15, coarse: float = 1.0) -> Array:
 
 
 class AntRulesPolicy(Policy):
-    """Trail-laying, trail-following ant rules (see the module docstring)."""
+    """Ant trail recruitment, the first rule that applies per agent:
+
+    1. avoid: a front ray closer than ``avoid_distance`` of its range → rotate to the freer side;
+    2. carry home: a carrier steers along its nest bearing and lays pheromone every step;
+    3. take visible food: a searcher that senses food steers at it;
+    4. follow trails outward: above ``trail_threshold``, steer to the antenna strongest when weighted
+       by ``outward_weight`` toward away-from-nest (turning outward first if facing the nest);
+    5. wander: forward, veering with probability ``wander_turn``.
+
+    Requires the plain 23-feature observation (no :class:`~stigmax.wrappers.FrameStack`).
+    """
 
     name = "rules"
 
