@@ -1,41 +1,6 @@
-"""Classical flocking models for ``flocking-v0``, following the leader: the baselines of issue 8.
-
-Each model reads only its own drone's observation, so each could run on a drone. They need what
-the document's 54 raycast features cannot give (which drone a ray hit, and how fast it moves), so
-they require the env's ``extended_obs`` block (beyond the document): the leader's relative position
-when within ``r_sense``, and the ``extended_neighbours`` nearest sensed followers' relative
-positions and velocities. Obstacles and walls come from the 24 obstacle rays, as for the learned
-policies. That is the "same observation budget where possible" of the issue: the same sensing
-range, neighbours limited to the nearest few, no global state.
-
-All four output a *desired velocity* (units/s); :func:`velocity_to_action` turns it into the env's
-acceleration command ``Δv / (max_force · dt)`` clipped to [−1, 1]², as a drone's velocity
-controller would. The models, as vectorised policies over all followers:
-
-* :class:`BoidsPolicy` — Reynolds (1987): separation (inverse-square repulsion inside
-  ``r_separation``), alignment (towards the neighbours' mean velocity), cohesion (towards their
-  centroid), plus leader attraction and obstacle avoidance, weighted and summed; preferred speed.
-* :class:`VicsekPolicy` — Vicsek et al. (1995): constant speed, heading = direction of the summed
-  unit velocities of itself and its neighbours within ``r_align``, plus uniform angular noise of
-  amplitude ``eta`` (η ∈ [0, 2π]). Pure Vicsek has no cohesion and no leader; following the
-  leader needs a term, so the leader's direction joins the sum with weight ``leader_weight`` (0
-  gives the original model), and obstacle repulsion with ``avoid_weight``.
-* :class:`CouzinPolicy` — Couzin et al. (2002, 2005): three zones. Any neighbour inside the zone
-  of repulsion (``r_repulsion``) → move away from them only; else orient with those in the zone of
-  orientation (< ``r_orientation``) and move towards those in the zone of attraction (<
-  ``r_attraction``); informed individuals (all followers here) add the leader's direction with
-  weight ``omega`` (Couzin 2005); the heading turns at most ``max_turn`` per step; constant speed.
-* :class:`OlfatiSaberPolicy` — Olfati-Saber (2006), algorithm 3 (flocking with obstacle
-  avoidance): α-agent gradient term of the pairwise potential (σ-norm, bump function, action
-  function φ_α, lattice distance ``d_alpha``), velocity consensus with the bump-weighted adjacency,
-  β-agents at the obstacle rays' hit points (repulsive φ_β within ``d_beta``), and the γ-agent
-  (navigational feedback) at the leader: ``−c1·(q − q_leader)`` when the leader is sensed. The
-  leader's velocity is not observed, so the γ velocity term damps towards the neighbours' mean
-  velocity instead (``c2``). Output is an acceleration, integrated into the desired velocity.
-
-Radii default to the env's zones (``r_too_close`` 1.5, ``r_in`` 3, ``r_out`` 7, ``r_sense`` 15):
-the same distances the learned policies are rewarded for.
-"""
+"""Classical flocking models for ``flocking-v0`` that follow the leader: Boids, Vicsek, Couzin and
+Olfati-Saber, each on its own drone's extended observation (the baselines of issue 8; see
+``docs/scenarios/flocking.md``)."""
 
 from __future__ import annotations
 
@@ -47,15 +12,12 @@ import numpy as np
 
 from stigmax.core.env import MultiAgentEnv
 from stigmax.core.policy import Policy, register_policy
+from stigmax.scenarios.flocking.types import NUM_OBS, NUM_RAYS, OBSTACLE_RAYS, VEL
 
 Array = jax.Array
 
-N_RAYS = 24
-VEL, OBST_RAYS, DRONE_RAYS, BASE = slice(0, 2), slice(2, 26), slice(26, 50), 54
-RAY_DIRS = np.stack(
-    [np.cos(np.deg2rad(15.0 * np.arange(N_RAYS))), np.sin(np.deg2rad(15.0 * np.arange(N_RAYS)))],
-    axis=1,
-).astype(np.float32)
+_RAY_RAD = np.deg2rad(15.0 * np.arange(NUM_RAYS))
+RAY_DIRS = np.stack([np.cos(_RAY_RAD), np.sin(_RAY_RAD)], axis=1).astype(np.float32)
 """``(24, 2)`` unit vectors of the rays (ray k at k·15°, counter-clockwise from +x)."""
 _EPS = 1e-6
 
@@ -77,10 +39,10 @@ class FlockView:
 
     def __init__(self, obs: Array, r_sense: float, max_speed: float, k: int) -> None:
         self.vel = obs[:, VEL] * max_speed
-        self.obstacle = obs[:, OBST_RAYS] * r_sense
-        self.leader = obs[:, BASE : BASE + 2] * r_sense
-        self.leader_seen = obs[:, BASE + 2] > 0.5
-        nb = obs[:, BASE + 3 : BASE + 3 + 5 * k].reshape(obs.shape[0], k, 5)
+        self.obstacle = obs[:, OBSTACLE_RAYS] * r_sense
+        self.leader = obs[:, NUM_OBS : NUM_OBS + 2] * r_sense
+        self.leader_seen = obs[:, NUM_OBS + 2] > 0.5
+        nb = obs[:, NUM_OBS + 3 : NUM_OBS + 3 + 5 * k].reshape(obs.shape[0], k, 5)
         self.rel_pos = nb[..., 0:2] * r_sense
         self.rel_vel = nb[..., 2:4] * max_speed
         self.valid = nb[..., 4] > 0.5
@@ -112,7 +74,8 @@ class FlockView:
 
 
 class _FlockPolicy(Policy):
-    """Shared plumbing: reads the env's constants, checks the extended block, converts outputs.
+    """Shared plumbing: reads the env's constants, checks the extended block, and turns a desired
+    velocity (units/s) into the acceleration command ``Δv / (max_force · dt)`` clipped to [−1, 1]².
 
     Subclasses set their defaults from :meth:`checked_params` (which refuses another env first),
     then call ``super().__init__`` to apply the overrides."""
@@ -164,7 +127,9 @@ class _FlockPolicy(Policy):
 
 
 class BoidsPolicy(_FlockPolicy):
-    """Reynolds' boids with leader attraction and obstacle avoidance (module docstring)."""
+    """Reynolds (1987) boids: separation (inverse-square, inside ``r_separation``, the leader
+    included), alignment, cohesion, leader pull and obstacle avoidance, weighted and summed, flown at
+    ``speed``."""
 
     name = "boids"
 
@@ -204,7 +169,9 @@ class BoidsPolicy(_FlockPolicy):
 
 
 class VicsekPolicy(_FlockPolicy):
-    """Vicsek's self-propelled particles with angular noise, plus leader and avoidance terms."""
+    """Vicsek et al. (1995): constant ``speed``, heading = summed unit velocities of itself and the
+    neighbours within ``r_align``, plus angular noise of amplitude ``eta`` ∈ [0, 2π]; the leader pull
+    (``leader_weight``, 0 = the original model) and obstacle repulsion (``avoid_weight``) join the sum."""
 
     name = "vicsek"
 
@@ -234,7 +201,9 @@ class VicsekPolicy(_FlockPolicy):
 
 
 class CouzinPolicy(_FlockPolicy):
-    """Couzin's zones of repulsion, orientation and attraction, with informed individuals."""
+    """Couzin et al. (2002, 2005): repulsion from anyone within ``r_repulsion`` (the leader too)
+    overrides orientation (< ``r_orientation``) and attraction (< ``r_attraction``); every follower is
+    informed (leader pull, weight ``omega``); turns at most ``max_turn`` per step at constant speed."""
 
     name = "couzin"
 
@@ -303,7 +272,9 @@ def phi_alpha(z: Array, r_alpha: Array, d_alpha: Array, a: float, b: float, h: f
 
 
 class OlfatiSaberPolicy(_FlockPolicy):
-    """Olfati-Saber's flocking with obstacle avoidance and a γ-agent at the leader."""
+    """Olfati-Saber (2006), algorithm 3: α-lattice gradient (leader included) and velocity
+    consensus, β-agents at the obstacle rays' hits, and a γ-agent pulling to the ring at ``r_leader``
+    around the leader when sensed, its velocity term damped towards the neighbours' mean."""
 
     name = "olfati_saber"
 
