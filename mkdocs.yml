@@ -43,7 +43,7 @@ markdown_extensions:
   - pymdownx.superfences
   - pymdownx.snippets:
       # `--8<-- "stigmax-example-scenario/..."` includes the example package's real files.
-      base_path: [docs/examples]
+      base_path: [!relative $docs_dir/examples]
       check_paths: true
 
 plugins:
