@@ -8,6 +8,7 @@ cannot resolve. One build, into a temporary directory.
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -23,6 +24,7 @@ def test_site_builds_strictly_without_warnings(tmp_path: Path) -> None:
         [str(MKDOCS), "build", "--strict", "--config-file", str(ROOT / "mkdocs.yml"),
          "--site-dir", str(site)],
         cwd=ROOT, capture_output=True, text=True, timeout=900,
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},  # Material's banner about MkDocs 2.0
     )  # fmt: skip
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log
