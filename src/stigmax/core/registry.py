@@ -3,7 +3,7 @@
 Registering is one call in the scenario's module; ``make`` forwards keyword overrides to the
 scenario, which rejects unknown keys and out-of-range values. Scenarios are found, not listed: every
 sub-package of :mod:`stigmax.scenarios`, then every module named in the ``stigmax.scenarios``
-entry-point group of an installed distribution (see ``docs/scenarios.md``).
+entry-point group of an installed distribution (see ``docs/extending.md``).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 :class:`OnnxPolicy` runs a :func:`stigmax.export.export_onnx` model with onnxruntime (imported when
 one is made), keeping its recurrent state; :func:`rules_actions` / :class:`RulesPolicy` are
-``stigmax.policies.foraging.AntRulesPolicy`` ported line by line to numpy.
+``stigmax.scenarios.foraging.baselines.AntRulesPolicy`` ported line by line to numpy.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def rules_actions(
     outward_weight: float = 2.0,
     wander_turn: float = 0.3,
 ) -> np.ndarray:
-    """The ant rules of ``stigmax.policies.foraging.AntRulesPolicy`` in numpy, ``(N, 2)`` int64.
+    """The ant rules of ``stigmax.scenarios.foraging.baselines.AntRulesPolicy`` in numpy, ``(N, 2)`` int64.
 
     A line-by-line port (float32 like the JAX original), so that a robot needs no JAX.
     ``u (N,)`` are the uniform draws of the random walk, passed in so tests can feed the JAX

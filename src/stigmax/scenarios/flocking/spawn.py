@@ -9,7 +9,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from stigmax.core import arena
+from stigmax.core import arena, roster
 from stigmax.scenarios.flocking.types import FlockingConfig, FlockingParams
 
 Array = jax.Array
@@ -99,10 +99,4 @@ def draw_roster(
         params.min_active_agents > 0, jax.random.randint(key_count, (), lo, hi + 1), n
     )
     n_active = jnp.where(params.num_active_agents > 0, params.num_active_agents, drawn)
-    active = jnp.arange(n) < n_active
-    score = jnp.where(active, jax.random.uniform(key_loss, (n,)), 2.0)
-    rank = jnp.argsort(jnp.argsort(score))
-    n_lost = jnp.round(params.agent_loss * n_active).astype(jnp.int32)
-    when = jax.random.randint(key_time, (n,), 1, jnp.maximum(params.max_steps, 2))
-    fail_time = jnp.where(rank < n_lost, when, jnp.iinfo(jnp.int32).max).astype(jnp.int32)
-    return active, fail_time
+    return roster.draw_roster(key_loss, key_time, n_active, params.agent_loss, params.max_steps, n)
