@@ -38,12 +38,14 @@ chromium:
 	{ echo "make: could not install chromium with apt-get" >&2; exit 1; }; \
 	[ -x "$(CHROMIUM)" ] || command -v chromium >/dev/null 2>&1 || { echo "make: chromium still missing after apt-get" >&2; exit 1; }
 
+# --dist loadgroup keeps each xdist_group (tests sharing compiled envs or a trained run) on one worker.
 test: $(VENV)/.installed chromium
-	$(BIN)/pytest -q -n 2
+	$(BIN)/pytest -q -n 2 --dist loadgroup
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/lint-imports
 
 bench-sim: $(VENV)/.installed
 	$(BIN)/python benchmarks/bench_sim.py

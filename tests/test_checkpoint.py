@@ -264,9 +264,13 @@ def test_leftovers_of_interrupted_saves_are_ignored(ckpt_dir: Path) -> None:
 def test_crash_during_commit_keeps_previous_checkpoint(
     ckpt_dir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    async_path = pytest.importorskip("orbax.checkpoint._src.path.async_path")
-    if not hasattr(async_path, "rename"):
-        pytest.skip("orbax internals changed: no async_path.rename to interrupt")
+    # orbax is a hard dependency; the crash is injected at its final rename (a private module: if a
+    # new orbax moves it, this fails and the injection point needs updating, rather than skipping).
+    from orbax.checkpoint._src.path import async_path
+
+    assert callable(getattr(async_path, "rename", None)), (
+        "orbax internals changed: no orbax.checkpoint._src.path.async_path.rename to interrupt"
+    )
     with Checkpointer(ckpt_dir) as ckpt:
         ckpt.save(1, make_state(1), {"step": 1})
 
