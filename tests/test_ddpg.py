@@ -20,7 +20,7 @@ from stigmax.algos.ddpg import (
     make_train,
 )
 from test_sac import ENV, _oracle_and_random_returns
-from toy_envs import CueEnv, ReachEnv, train_in_chunks
+from toy_envs import CueEnv, ReachEnv, offpolicy_config, train_in_chunks
 
 CONFIG = dict(
     num_envs=8,
@@ -50,6 +50,11 @@ def _learner(ts):
 
 def _leaves(tree):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def _tree_equal(a, b) -> None:
+    for x, y in zip(_leaves(a), _leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
 
 
 # ------------------------------------------------------------------------------------------ targets
@@ -218,67 +223,74 @@ def test_ddpg_learns_the_reach_task(trained):
 
 
 # ------------------------------------------------------------------------------------------ runner
-@pytest.fixture
-def reach_registered():
-    from stigmax.core.registry import _REGISTRY, register
-
-    if "reachtest-v0" not in _REGISTRY:
-        register("reachtest-v0", ReachEnv, "continuous trainer test task")
-    yield "reachtest-v0"
-
-
-def _ddpg_config(noise="ou"):
-    return {
-        "env": "reachtest-v0",
-        "algorithm": "ddpg",
-        "env_config": {"num_agents": 2, "max_steps": 4},
-        "algo": {
-            "num_envs": 2,
-            "total_env_steps": 2 * 6,
-            "buffer_size": 64,
-            "batch_size": 8,
-            "learning_starts": 4,
-            "updates_per_step": 2,
-            "hidden": "16,16",
-            "noise": noise,
-        },
-        "run": {
-            "log_every": 3,
-            "eval_every": 3,
-            "eval_episodes": 2,
-            "checkpoint_every": 3,
-            "progress": False,
-        },
-    }
-
-
-def test_ddpg_runs_through_the_runner_and_loads_as_a_policy(reach_registered, tmp_path):
+@pytest.mark.xdist_group("ddpg_run")
+def test_ddpg_runs_through_the_runner_and_loads_as_a_policy(reach_env, ddpg_run):
     import stigmax
-    from stigmax.training import build, load_run, train
+    from stigmax.training import build, load_run
     from stigmax.training.runlog import MetricsLog
 
-    run = train(_ddpg_config(), out=tmp_path / "run")
-    setup, ts = load_run(run)
+    setup, ts = load_run(ddpg_run)
     assert isinstance(setup.trainer, DDPG) and setup.config["algorithm"] == "ddpg"
     assert setup.config["algo"]["noise"] == "ou" and setup.config["algo"]["actor_lr"] == 1e-3
     assert int(ts.update) == 6 and int(ts.buffer.size) == 6 * 4
     # Learning needs 4 env steps and 8 rows: from update 3 on (4 env steps done after update 2).
     assert int(ts.grad_steps) == 2 * (6 - 2)
     assert ts.runner.noise.shape == (4, 2)
-    records = MetricsLog.read(run / "metrics.jsonl")
+    records = MetricsLog.read(ddpg_run / "metrics.jsonl")
     assert "eval/return" in records[-1] and "critic_loss" in records[-1]
-    policy = stigmax.load_policy(run)
+    policy = stigmax.load_policy(ddpg_run)
     obs, _ = policy.env.reset(jax.random.PRNGKey(0))
     actions, _ = policy.act(jax.random.PRNGKey(1), obs, policy.init_carry(2))
     assert actions.shape == (2, 2) and np.all(np.abs(np.asarray(actions)) <= 1.0)
     mu = setup.trainer.actor.apply(ts.actor_params, obs, method="dist").mode()
     np.testing.assert_array_equal(np.asarray(actions), np.asarray(mu))
+    config = offpolicy_config("ddpg", noise="ou")
     with pytest.raises(ValueError, match=r"ddpg: unknown key 'alpha_lr'"):
-        build({**_ddpg_config(), "algo": {"alpha_lr": 1e-3}})
+        build({**config, "algo": {"alpha_lr": 1e-3}})
     with pytest.raises(ValueError, match=r"ddpg: 'noise' = 'pink'.*one of 'gaussian', 'ou'"):
-        build({**_ddpg_config(), "algo": {"noise": "pink"}})
-    with pytest.raises(ValueError, match=r"'algorithm' = 'td3' is not one of mappo, sac, ddpg"):
-        build({**_ddpg_config(), "algorithm": "td3"})
+        build({**config, "algo": {"noise": "pink"}})
+    with pytest.raises(ValueError, match=r"'algorithm' = 'td3' is not one of ddpg, mappo, sac"):
+        build({**config, "algorithm": "td3"})
+
+
+@pytest.mark.xdist_group("ddpg_run")
+def test_resume_continues_exactly_with_the_ou_noise_state(reach_env, ddpg_run, tmp_path):
+    """6 updates straight (the shared run) equal 3 updates, a checkpoint, a resume in a new
+    ``train`` call and 3 more, bit for bit: parameters, targets, optimisers, buffer, counters and
+    the Ornstein-Uhlenbeck state of every agent. The noise state at the checkpoint is mid-episode
+    (not the zeros a fresh episode starts from) and matters: resuming from zeros instead diverges."""
+    from stigmax.training import load_run, train
+
+    half = train(offpolicy_config("ddpg", noise="ou"), out=tmp_path / "half", max_updates=3)
+    setup, mid = load_run(half)
+    assert int(mid.update) == 3 and int(mid.grad_steps) == 2  # learning ran before the checkpoint
+    noise = np.asarray(mid.runner.noise)
+    # 3 steps into the 4-step episodes: every agent's process has moved off zero.
+    assert noise.shape == (4, 2) and np.all(noise != 0.0)
+    train(None, resume=half)
+    _, a = load_run(ddpg_run)
+    _, b = load_run(half)
+    assert int(a.update) == int(b.update) == 6 and int(b.grad_steps) == 2 * (6 - 2)
+    leaves_a = jax.tree_util.tree_flatten_with_path(a)[0]
+    leaves_b = jax.tree_util.tree_leaves(b)
+    for (path, x), y in zip(leaves_a, leaves_b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=str(path))
+    np.testing.assert_array_equal(np.asarray(a.runner.noise), np.asarray(b.runner.noise))
+    assert np.any(np.asarray(b.runner.noise) != 0.0)
+    # The same 3 updates from the checkpoint with the noise state zeroed end elsewhere: update 4
+    # acts with other noise (the processes restart with the episodes after it), so other actions
+    # are stored and learned from. The noise state is part of what a resume has to restore.
+    run = jax.jit(setup.trainer.run, static_argnums=1)
+    kept, _ = run(mid, 3)
+    _tree_equal(kept, b)  # the direct run is the runner's
+    lost, _ = run(mid.replace(runner=mid.runner.replace(noise=jnp.zeros_like(mid.runner.noise))), 3)
+    rows = slice(3 * 4, 4 * 4)  # update 4's rows: 2 arenas x 2 agents
+    assert not np.array_equal(lost.buffer.data["action"][rows], b.buffer.data["action"][rows])
+    for name in ("actor_params", "critic_params"):
+        assert any(
+            not np.array_equal(x, y)
+            for x, y in zip(_leaves(getattr(lost, name)), _leaves(getattr(b, name)), strict=True)
+        ), name
 
 
 def test_config_defaults_errors_and_the_preset():

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import yaml
 
+from fast_jit import fast_jit
 from stigmax.algos import curriculum as cur
 from stigmax.algos.mappo import MAPPO, make_config, make_train
 from stigmax.algos.ppo_core import chunk_sequences, chunk_start_carries
 from stigmax.core.policy import Policy
-from stigmax.core.registry import _REGISTRY, register
 from stigmax.core.spaces import Box
-from toy_envs import CueEnv, ReachEnv
+from toy_envs import CueEnv, ReachEnv, mappo_cue_config
 
 TINY = dict(
     num_envs=4,
@@ -40,12 +40,12 @@ def cue_rollout():
     """One rollout of 10 steps on 4-step episodes (resets fall inside chunks), agent 0 dead."""
     env = CueEnv(num_agents=2, max_steps=4, dead_agents=1)
     trainer = MAPPO(env, make_config(TINY))
-    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    ts = fast_jit(trainer.init)(jax.random.PRNGKey(0))
 
     def roll(ts):
         return trainer._rollout(ts, ts.key, trainer.stage_params(ts.curriculum.stage))
 
-    _runner, traj, _last_value, episodes = jax.jit(roll)(ts)
+    _runner, traj, _last_value, episodes = fast_jit(roll)(ts)
     return trainer, ts, traj, episodes
 
 
@@ -126,18 +126,35 @@ LEARN = dict(
 @pytest.mark.parametrize("recurrent", [True, False])
 def test_recurrent_mappo_learns_the_cue_memory_task(recurrent):
     """Recalling a cue seen once needs memory: recurrent MAPPO gets near every step right within a
-    tiny budget, while a feed-forward policy cannot beat 1 + (L - 1) / 2 of L steps."""
+    tiny budget, while a feed-forward policy learns the first step only: 1 + (L - 1) / 2 of L.
+
+    A policy that learned nothing scores 0.5 (the cue is a fair coin), the feed-forward optimum 0.6.
+    The late score is the mean over the last 10 updates' 640 episodes (6,400 agent-steps): its
+    standard deviation is at most 0.011 for a policy that ignores the cue (0.006 for one that
+    samples evenly), so the bound 0.56 is more than 5 standard deviations above chance. The first
+    step is read off the trained actor directly: the cue's own action is near-certain.
+    """
+    from stigmax.policies.learned import LearnedPolicy
+
     env = CueEnv(num_agents=2, max_steps=5)
     train = make_train({**LEARN, "recurrent": recurrent}, env)
-    _ts, metrics = jax.jit(train)(jax.random.PRNGKey(1))
-    hits = np.asarray(metrics["episode/hits"])  # per episode, both agents: at most 10
+    ts, metrics = jax.jit(train)(jax.random.PRNGKey(1))
+    hits = np.asarray(metrics["episode/hits"])  # per update, mean over its 64 episodes: at most 10
     late = np.nanmean(hits[-10:]) / 10.0
     early = np.nanmean(hits[:5]) / 10.0
-    assert early < 0.65  # chance is 0.5 (after the first step)
+    assert early < 0.65, early  # chance is 0.5 (after the first step)
     if recurrent:
         assert late > 0.9, late
     else:
-        assert 0.5 < late < 0.66, late  # learns the first step only
+        assert 0.56 < late < 0.66, late  # learns the first step only
+    # First step (obs [first, cue, time] = [1, +-1, 0]): the probability of acting with the cue.
+    policy = LearnedPolicy(env, train.trainer.actor, ts.actor_params, deterministic=False)
+    obs = jnp.array([[1.0, 1.0, 0.0], [1.0, -1.0, 0.0]])
+    _, dist = train.trainer.actor.apply(
+        ts.actor_params, policy.init_carry(2), obs, jnp.ones(2, bool), method="step"
+    )
+    p_cue = np.exp(np.asarray(dist.log_prob(jnp.array([[1], [0]]))))  # (N, 1) sub-actions
+    assert np.all(p_cue > 0.9), p_cue  # an untrained actor: about 0.5 each
 
 
 # ------------------------------------------------------------------------------------------ curriculum
@@ -185,7 +202,7 @@ def test_curriculum_promotes_inside_the_jitted_trainer():
         window=2,
     )
     train = make_train({**TINY, "total_env_steps": 4 * 10 * 4}, env, curriculum)
-    ts, metrics = jax.jit(train)(jax.random.PRNGKey(0))
+    ts, metrics = fast_jit(train)(jax.random.PRNGKey(0))
     np.testing.assert_array_equal(np.asarray(metrics["stage"]), [0, 1, 1, 1])
     np.testing.assert_array_equal(np.asarray(metrics["promoted"]), [0, 1, 0, 0])
     # Stage 0 ran 2-step episodes (5 per env per rollout), stage 1 the 5-step ones.
@@ -259,13 +276,6 @@ def test_config_errors_are_clear():
 
 
 # ------------------------------------------------------------------------------------------ runner
-@pytest.fixture(scope="module")
-def cue_registered():
-    if "cuetest-v0" not in _REGISTRY:
-        register("cuetest-v0", CueEnv, "trainer test task")
-    yield "cuetest-v0"
-
-
 def _runner_config(**algo):
     return {
         "env": "cuetest-v0",
@@ -281,26 +291,15 @@ def _runner_config(**algo):
     }
 
 
-def _two_phase_config():
-    """Phase A: 8 one-agent arenas for 4 updates (its budget); phase B: 4 two-agent arenas."""
-    config = _runner_config()
-    config["algo"]["total_env_steps"] = 4 * 8 * 10 + 2 * 4 * 10  # 6 updates in all
-    config["curriculum"] = {
-        "window": 2,
-        "stages": [
-            {"name": "A", "env_config": {"num_agents": 1}, "num_envs": 8, "budget": 4 * 8 * 10},
-            {"name": "B", "params": {"max_steps": 5}},
-        ],
-    }
-    return config
-
-
-def test_resume_continues_exactly_across_a_phase_switch(cue_registered, tmp_path):
+@pytest.mark.xdist_group("mappo_cue_run")
+def test_resume_continues_exactly_across_a_phase_switch(cue_env, mappo_cue_run, tmp_path):
+    """The shared run trained 6 updates straight (phase A 8 one-agent arenas for 4, phase B 4
+    two-agent arenas for 2); 2 updates, a resume and 4 more give the same state bit for bit."""
     from stigmax.training import load_run, train
     from stigmax.training.runlog import MetricsLog
 
-    straight = train(_two_phase_config(), out=tmp_path / "straight")
-    half = train(_two_phase_config(), out=tmp_path / "half", max_updates=2)
+    straight = mappo_cue_run
+    half = train(mappo_cue_config(), out=tmp_path / "half", max_updates=2)
     assert load_run(half)[1].update == 2
     train(None, resume=half)  # switches phase at update 4, after the resume
     _, a = load_run(straight)
@@ -323,7 +322,7 @@ def test_resume_continues_exactly_across_a_phase_switch(cue_registered, tmp_path
         train(None, {"algo.epochs": 3}, resume=half)
 
 
-def test_nan_guard_stops_before_writing_a_checkpoint(cue_registered, tmp_path):
+def test_nan_guard_stops_before_writing_a_checkpoint(cue_env, tmp_path):
     from stigmax.training import train
     from stigmax.training.runlog import NonFiniteError
 
@@ -334,13 +333,13 @@ def test_nan_guard_stops_before_writing_a_checkpoint(cue_registered, tmp_path):
     assert not any((tmp_path / "nan" / "checkpoints").glob("[0-9]*"))
 
 
-def test_load_policy_acts_like_a_scripted_policy(cue_registered, tmp_path):
+@pytest.mark.xdist_group("mappo_cue_run")
+def test_load_policy_acts_like_a_scripted_policy(cue_env, mappo_cue_run, tmp_path):
     import stigmax
     from stigmax.evaluation.rollout import evaluate
-    from stigmax.policies import make_policy
-    from stigmax.training import train
+    from stigmax.training import make_policy
 
-    run = train(_runner_config(), out=tmp_path / "run", max_updates=2)
+    run = mappo_cue_run
     policy = stigmax.load_policy(run)
     env = policy.env
     carry = policy.init_carry(env.num_agents)
@@ -378,15 +377,18 @@ SHARD_SCRIPT = textwrap.dedent(
     import json, sys
     import jax, numpy as np
     sys.path.insert(0, {tests!r})
+    from fast_jit import fast_jit
     from toy_envs import CueEnv
     from stigmax.algos.mappo import make_train
+    from stigmax.jaxcache import enable_compilation_cache
+    enable_compilation_cache({cache!r})
     assert len(jax.devices()) == 2, jax.devices()
     env = CueEnv(num_agents=2, max_steps=4)
     cfg = {cfg!r}
     out = {{}}
     for shard in (True, False):
         train = make_train({{**cfg, "shard": shard}}, env)
-        ts, _ = jax.jit(train)(jax.random.PRNGKey(3))
+        ts, _ = fast_jit(train)(jax.random.PRNGKey(3))  # both programs: the same light XLA options
         out[shard] = ts
     devices = len(out[True].runner.obs.sharding.device_set)
     diff = max(
@@ -400,7 +402,8 @@ SHARD_SCRIPT = textwrap.dedent(
 
 
 def test_sharded_training_on_two_cpu_devices_matches_one_device():
-    script = SHARD_SCRIPT.format(tests=str(Path(__file__).parent), cfg=TINY)
+    tests, cache = Path(__file__).resolve().parent, jax.config.jax_compilation_cache_dir
+    script = SHARD_SCRIPT.format(tests=str(tests), cache=cache, cfg=TINY)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     out = subprocess.run(
         [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
@@ -438,12 +441,12 @@ def reach_rollout():
     """One rollout of a recurrent MAPPO with a Gaussian head on 2-D actions in [-1, 1]."""
     env = _ClipSpyReachEnv(num_agents=2, max_steps=5)
     trainer = MAPPO(env, make_config({**TINY, "log_std_init": 0.0}))  # std 1: many samples past ±1
-    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    ts = fast_jit(trainer.init)(jax.random.PRNGKey(0))
 
     def roll(ts):
         return trainer._rollout(ts, ts.key, trainer.stage_params(ts.curriculum.stage))
 
-    _runner, traj, _last_value, episodes = jax.jit(roll)(ts)
+    _runner, traj, _last_value, episodes = fast_jit(roll)(ts)
     return trainer, ts, traj, episodes
 
 
@@ -475,7 +478,7 @@ def test_continuous_rollout_shapes_dtypes_and_clipping(reach_rollout):
 
 def test_continuous_update_metrics_are_finite(reach_rollout):
     trainer, ts, _, _ = reach_rollout
-    new_ts, metrics = jax.jit(trainer.update)(ts)
+    new_ts, metrics = fast_jit(trainer.update)(ts)
     assert int(new_ts.update) == 1
     for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "action_std"):
         assert np.isfinite(float(metrics[name])), name
@@ -564,14 +567,7 @@ def test_log_std_init_is_validated():
         make_config({"log_std_init": 3.0})
 
 
-@pytest.fixture(scope="module")
-def reach_registered():
-    if "reachtest-v0" not in _REGISTRY:
-        register("reachtest-v0", ReachEnv, "continuous trainer test task")
-    yield "reachtest-v0"
-
-
-def test_continuous_run_trains_loads_greedily_and_exports(reach_registered, tmp_path):
+def test_continuous_run_trains_loads_greedily_and_exports(reach_env, tmp_path):
     import stigmax
     from stigmax import export as X
     from stigmax.evaluation.rollout import evaluate
@@ -579,7 +575,7 @@ def test_continuous_run_trains_loads_greedily_and_exports(reach_registered, tmp_
     from stigmax.training.runlog import MetricsLog
 
     config = _runner_config()
-    config["env"] = reach_registered
+    config["env"] = reach_env
     config["env_config"] = {"num_agents": 2, "max_steps": 4}
     run = train(config, {"algo.log_std_init": -1.0}, out=tmp_path / "run", max_updates=2)
     setup, ts = load_run(run)
@@ -647,9 +643,7 @@ def _sac_config():
     }
 
 
-def test_sac_runs_through_the_runner_resumes_exactly_and_keeps_its_buffer(
-    reach_registered, tmp_path
-):
+def test_sac_runs_through_the_runner_resumes_exactly_and_keeps_its_buffer(reach_env, tmp_path):
     import stigmax
     from stigmax.algos.sac import SAC
     from stigmax.training import build, load_run, train
@@ -676,7 +670,7 @@ def test_sac_runs_through_the_runner_resumes_exactly_and_keeps_its_buffer(
     obs, _ = policy.env.reset(jax.random.PRNGKey(0))
     actions, _ = policy.act(jax.random.PRNGKey(1), obs, policy.init_carry(2))
     assert actions.shape == (2, 2) and np.all(np.abs(np.asarray(actions)) <= 1.0)
-    with pytest.raises(ValueError, match=r"'algorithm' = 'ppo' is not one of mappo, sac"):
+    with pytest.raises(ValueError, match=r"'algorithm' = 'ppo' is not one of ddpg, mappo, sac"):
         build({**_sac_config(), "algorithm": "ppo"})
     with pytest.raises(ValueError, match=r"sac: unknown key 'epochs'"):
         build({**_sac_config(), "algo": {"epochs": 3}})

@@ -312,3 +312,63 @@ class RelayEnv(MultiAgentEnv):
 
     def action_space(self, params=None):
         return Discrete(2)
+
+
+# ------------------------------------------------------------------------------------------ runner configs
+# Tiny train configs on the toy envs for tests that go through the runner (``stigmax.training.train``):
+# the session-scoped runs of ``conftest.py`` and the tests that train beside them use the same ones.
+RUN_SETTINGS = {"log_every": 3, "eval_every": 3, "eval_episodes": 2, "checkpoint_every": 3}
+
+
+def mappo_cue_config() -> dict[str, Any]:
+    """MAPPO on the cue task, two curriculum phases: phase A 8 one-agent arenas for 4 updates (its
+    budget), phase B 4 two-agent arenas for 2 more (6 updates, 400 env steps). Logs, evaluates and
+    checkpoints every 2 updates."""
+    return {
+        "env": "cuetest-v0",
+        "env_config": {"num_agents": 2, "max_steps": 4},
+        "algo": {
+            "num_envs": 4,
+            "rollout_len": 10,
+            "chunk_len": 5,
+            "epochs": 2,
+            "hidden": 16,
+            "layer_norm": False,
+            "total_env_steps": 4 * 8 * 10 + 2 * 4 * 10,
+        },
+        "curriculum": {
+            "window": 2,
+            "stages": [
+                {"name": "A", "env_config": {"num_agents": 1}, "num_envs": 8, "budget": 4 * 8 * 10},
+                {"name": "B", "params": {"max_steps": 5}},
+            ],
+        },
+        "run": {
+            **RUN_SETTINGS,
+            "log_every": 2,
+            "eval_every": 2,
+            "checkpoint_every": 2,
+            "progress": False,
+        },
+    }
+
+
+def offpolicy_config(algorithm: str, **algo: Any) -> dict[str, Any]:
+    """SAC or DDPG on the reach task: 2 arenas of 2 agents, 6 updates, learning from update 3 on
+    (4 env steps done and 8 rows stored); logs, evaluates and checkpoints every 3 updates."""
+    return {
+        "env": "reachtest-v0",
+        "algorithm": algorithm,
+        "env_config": {"num_agents": 2, "max_steps": 4},
+        "algo": {
+            "num_envs": 2,
+            "total_env_steps": 2 * 6,
+            "buffer_size": 64,
+            "batch_size": 8,
+            "learning_starts": 4,
+            "updates_per_step": 2,
+            "hidden": "16,16",
+            **algo,
+        },
+        "run": {**RUN_SETTINGS, "progress": False},
+    }
