@@ -285,7 +285,8 @@ def test_local_run_writes_tidy_table_report_and_resumes(
 
 
 def test_ray_executor_gives_the_local_results(tmp_path: Path) -> None:
-    ray = pytest.importorskip("ray")
+    import ray  # a hard dependency: missing, the test fails instead of skipping
+
     raw = tiny_raw()
     raw["studies"] = raw["studies"][:1]
     raw["studies"][0]["factors"]["policy"] = ["random"]
@@ -486,12 +487,8 @@ class _Pick(Policy):
 
 
 @pytest.fixture
-def pick_registered(monkeypatch: pytest.MonkeyPatch) -> str:
-    from stigmax.policies import base, list_policies
-
-    list_policies()  # fill the table first, so only the test's entry is undone afterwards
-    monkeypatch.setitem(base._POLICIES, "test_pick", _Pick)
-    return "test_pick"
+def pick_registered(register_policy: Any) -> str:
+    return register_policy("test_pick", _Pick)
 
 
 def controller_raw(**controllers: Any) -> dict[str, Any]:
@@ -589,7 +586,7 @@ def test_controller_cells_follow_module_seeds_and_fingerprints(pick_registered: 
 
 
 def test_a_controller_of_a_training_and_a_registered_policy_runs_end_to_end(
-    pick_registered: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    pick_registered: str, cue_env: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """On the toy cue task: a tiny training (2 seeds), a controller of it and ``random``, and one of
     the training twice, which must play exactly like the training alone (greedy modules ignore the
@@ -597,11 +594,6 @@ def test_a_controller_of_a_training_and_a_registered_policy_runs_end_to_end(
     gets) evaluates alike."""
     import pickle
 
-    from stigmax.core.registry import _REGISTRY, register
-    from toy_envs import CueEnv
-
-    if "cuetest-v0" not in _REGISTRY:
-        register("cuetest-v0", CueEnv, "trainer test task")
     config = tmp_path / "cue.yaml"
     algo = {"num_envs": 4, "rollout_len": 10, "chunk_len": 5, "epochs": 1, "hidden": 16}
     run = {"log_every": 1, "eval_every": 2, "eval_episodes": 2, "checkpoint_every": 2}
