@@ -11,15 +11,15 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import onnx  # noqa: F401  (hard dependencies: missing, the suite fails here)
+import onnxruntime  # noqa: F401
 import pytest
-
-pytest.importorskip("onnx")
-pytest.importorskip("onnxruntime")
 
 from stigmax import export as X
 from stigmax.algos.ddpg import DeterministicActor, ddpg_policy
 from stigmax.algos.sac import SquashedGaussianActor, sac_policy
 from stigmax.core.spaces import Box
+from stigmax.export import verify as V
 from stigmax.nets import Actor
 from stigmax.policies.learned import LearnedPolicy
 from toy_envs import ReachEnv
@@ -122,7 +122,7 @@ def test_onnx_numpy_and_the_evaluation_policy_agree(case: str) -> None:
     if spec.head == "gaussian":
         assert clipped > 0  # the clip to the Box was exercised
     # The export's own float check agrees (what export_onnx gates on).
-    assert X._check_float(sess, spec, actor, policy.params, seed=0) <= 1e-4
+    assert V.check_float(sess, spec, actor, policy.params, seed=0) <= 1e-4
 
 
 def test_tanh_head_is_rescaled_onto_asymmetric_bounds() -> None:
@@ -176,63 +176,19 @@ def test_remaining_refusals_are_clear() -> None:
 
 
 # ------------------------------------------------------------------------------------------ runs
-@pytest.fixture(scope="module")
-def reach_registered() -> str:
-    from stigmax.core.registry import _REGISTRY, register
-
-    if "reachtest-v0" not in _REGISTRY:
-        register("reachtest-v0", ReachEnv, "continuous trainer test task")
-    return "reachtest-v0"
-
-
-RUN = {
-    "log_every": 3,
-    "eval_every": 3,
-    "eval_episodes": 1,
-    "checkpoint_every": 3,
-    "progress": False,
-}
-
-
-def _offpolicy_config(algorithm: str) -> dict[str, Any]:
-    algo = {
-        "num_envs": 2,
-        "total_env_steps": 2 * 6,
-        "buffer_size": 64,
-        "batch_size": 8,
-        "learning_starts": 4,
-        "updates_per_step": 2,
-        "hidden": "16,16",
-    }
-    return {
-        "env": "reachtest-v0",
-        "algorithm": algorithm,
-        "env_config": {"num_agents": 3, "max_steps": 6},
-        "algo": algo,
-        "run": RUN,
-    }
-
-
-@pytest.fixture(scope="module")
-def runs(reach_registered: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    from stigmax.train import train
-
-    # One DDPG run: a trained Gaussian MAPPO run is exported end to end by
-    # tests/test_train.py::test_continuous_run_trains_loads_greedily_and_exports.
-    root = tmp_path_factory.mktemp("export_continuous")
-    return {"ddpg": train(_offpolicy_config("ddpg"), out=root / "ddpg")}
-
-
-@pytest.mark.parametrize("algo", ["ddpg"])
-def test_run_exports_float_and_int8(runs: dict[str, Path], tmp_path: Path, algo: str) -> None:
+# The DDPG run is conftest's session-wide ``ddpg_run`` (shared with test_ddpg, trained once per
+# worker); a trained Gaussian MAPPO run is exported end to end by
+# tests/test_train.py::test_continuous_run_trains_loads_greedily_and_exports.
+@pytest.mark.xdist_group("ddpg_run")
+def test_run_exports_float_and_int8(ddpg_run: Path, reach_env: str, tmp_path: Path) -> None:
     import stigmax
-    from stigmax.train import load_run
+    from stigmax.training import load_run
 
-    run = runs[algo]
+    run = ddpg_run
     path = tmp_path / "policy.onnx"
     report = X.export_onnx(run, path)
     assert path.stat().st_size == report.float_bytes and report.float_max_error <= 1e-5
-    assert report.float_us > 0 and report.spec.head == ("tanh" if algo == "ddpg" else "gaussian")
+    assert report.float_us > 0 and report.spec.head == "tanh"
     assert "Box 2" in report.format()
     # The exported model acts as the loaded run's evaluation policy over a rollout.
     setup, _ = load_run(run)
@@ -262,12 +218,14 @@ def test_run_exports_float_and_int8(runs: dict[str, Path], tmp_path: Path, algo:
     q_path = tmp_path / "policy_int8.onnx"
     q = X.export_onnx(run, q_path, int8=True, check_steps=12)
     assert q.int8 and q_path.stat().st_size == q.int8_bytes > 0 and q.int8_us > 0
-    assert q.agent_steps == 12 * 3 and q.action_disagreement is None
+    assert q.agent_steps == 12 * env.num_agents and q.action_disagreement is None
     assert 0.0 <= q.relative_action_error <= X.MAX_ACTION_ERROR == q.action_error_bound
     assert q.max_action_error == pytest.approx(q.relative_action_error * 2.0)  # Box width 2
     assert "of the Box width" in q.format()
     q_sess = X.session(q_path)
-    assert "int8" in q_sess.get_modelmeta().custom_metadata_map["quantization"]
+    q_meta = q_sess.get_modelmeta().custom_metadata_map
+    assert "int8" in q_meta["quantization"] and q_meta["int8_check_cpu"] == q.int8_cpu
+    assert q_meta["quantization_options"] == X.QUANT_OPTIONS.metadata() == q.quantization
     a_q, _ = q_sess.run(
         ["actions", "h_out"],
         {
@@ -278,16 +236,17 @@ def test_run_exports_float_and_int8(runs: dict[str, Path], tmp_path: Path, algo:
     assert a_q.shape == (1, 2) and np.all(np.abs(a_q) <= 1.0)
 
 
+@pytest.mark.xdist_group("ddpg_run")
 def test_int8_refused_by_a_tight_bound_writes_nothing(
-    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    ddpg_run: Path, reach_env: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path = tmp_path / "policy.onnx"
     path.write_bytes(b"previous model")
     with pytest.raises(X.ExportError, match=r"int8 model refused, nothing written.*Box width"):
-        X.export_onnx(runs["ddpg"], path, int8=True, check_steps=4, max_action_error=0.0)
+        X.export_onnx(ddpg_run, path, int8=True, check_steps=4, max_action_error=0.0)
     assert path.read_bytes() == b"previous model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.onnx"]
-    argv = [str(runs["ddpg"]), "--onnx", str(path), "--int8", "--check-steps", "3"]
+    argv = [str(ddpg_run), "--onnx", str(path), "--int8", "--check-steps", "3"]
     assert X.main_export([*argv, "--max-action-error", "0"]) == 1
     assert "int8 model refused" in capsys.readouterr().err
     assert X.main_export(argv) == 0 and "tanh Box 2" in capsys.readouterr().out

@@ -11,10 +11,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import onnx
+import onnxruntime as ort
 import pytest
-
-pytest.importorskip("onnx")
-pytest.importorskip("onnxruntime")
 
 import stigmax
 from robot_stubs import SerialStub
@@ -22,10 +21,10 @@ from stigmax import export as X
 from stigmax.core import field, kinematics
 from stigmax.core.sensors import raycast_obstacles, raycast_walls
 from stigmax.nets import Actor
-from stigmax.policies.foraging import AntRulesPolicy
 from stigmax.robot import runtime as R
 from stigmax.robot.esp32_sim import integrate_pose
 from stigmax.scenarios import foraging as F
+from stigmax.scenarios.foraging.baselines import AntRulesPolicy
 
 OBS_DIM = 23
 NVEC = (5, 2)
@@ -86,11 +85,47 @@ TINY = {
 
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from stigmax.train import train
+    """A barely trained foraging run (40 env steps); its tests share the ``xdist_group`` mark
+    ``export_tiny_run``, so ``--dist loadgroup`` trains it once."""
+    from stigmax.training import train
 
     root = Path(__file__).resolve().parent.parent
     out = tmp_path_factory.mktemp("export") / "run"
     return train(root / "configs" / "train" / "foraging.yaml", TINY, out=out)
+
+
+PEAK = 100.0
+"""How much :func:`peaked_run` scales the policy head's kernel."""
+
+
+@pytest.fixture(scope="module")
+def peaked_run(tiny_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of the tiny run whose latest checkpoint has the policy head's kernel scaled by
+    :data:`PEAK`. The tiny run is barely trained: its head (init gain 0.01) spans 0.045 logits and
+    its greedy actions hinge on the head's bias, so they flip on any noise. Scaled, the logits span
+    a few units and follow the observation through the trunk, which is what int8 quantizes (the
+    head stays float32): a flipped action or a large logit error then means int8 is wrong."""
+    import shutil
+
+    from stigmax.training import CHECKPOINT_DIR, load_run
+    from stigmax.training.checkpoint import Checkpointer
+
+    run = tmp_path_factory.mktemp("peaked") / "run"
+    shutil.copytree(tiny_run, run)
+    _, ts = load_run(run)
+
+    def peak(path: Any, x: Any) -> Any:
+        keys = [getattr(k, "key", None) for k in path]
+        return x * PEAK if keys[-3:] == ["head", "Dense_0", "kernel"] else x
+
+    params = jax.tree_util.tree_map_with_path(peak, ts.actor_params)
+    assert not jax.tree_util.tree_all(
+        jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), params, ts.actor_params)
+    )
+    with Checkpointer(run / CHECKPOINT_DIR) as ckpt:
+        step = ckpt.latest_step()
+        ckpt.save(step + 1, ts.replace(actor_params=params), ckpt.restore_metadata(step))
+    return run
 
 
 # ------------------------------------------------------------------------------------------ export
@@ -125,8 +160,9 @@ def test_flax_numpy_onnx_agree_on_random_inputs(
         assert np.abs(h_f).max() > 0.1  # the state really evolved
 
 
+@pytest.mark.xdist_group("export_tiny_run")
 def test_exported_run_matches_flax_over_a_rollout(tiny_run: Path, tmp_path: Path) -> None:
-    from stigmax.train import load_run
+    from stigmax.training import load_run
 
     path = tmp_path / "policy.onnx"
     report = X.export_onnx(tiny_run, path)
@@ -159,44 +195,53 @@ def test_exported_run_matches_flax_over_a_rollout(tiny_run: Path, tmp_path: Path
     assert not robots[0].h.any()
 
 
-def test_int8_export_is_accepted_and_reports_sane_numbers(tiny_run: Path, tmp_path: Path) -> None:
-    import onnxruntime as ort
-
+@pytest.mark.xdist_group("export_tiny_run")
+def test_int8_export_is_accepted_and_reports_sane_numbers(peaked_run: Path, tmp_path: Path) -> None:
     path = tmp_path / "policy_int8.onnx"
-    report = X.export_onnx(tiny_run, path, int8=True, check_steps=60)
+    report = X.export_onnx(peaked_run, path, int8=True, check_steps=60)
     assert report.int8 and path.stat().st_size == report.int8_bytes > 0
     assert report.check_steps == 60 and report.agent_steps == 60 * 4
+    assert report.logit_range > 1.0  # peaked: the unscaled head spans 0.045
+    # Measured on AVX2 (uint8 weights): no flipped action, logit error 0.16% of the range. The
+    # old full-range int8 weights gave 6.7% there (saturated 16-bit sums): 1% catches that.
     assert 0.0 <= report.action_disagreement <= X.MAX_ACTION_DISAGREEMENT
-    assert 0.0 < report.max_logit_error <= report.logit_range * X.MAX_LOGIT_ERROR
+    assert 0.0 < report.relative_logit_error <= 0.01 < X.MAX_LOGIT_ERROR
     assert report.relative_logit_error == pytest.approx(report.max_logit_error / report.logit_range)
     assert 0.0 < report.max_state_error < 0.5
     assert report.float_bytes > 0 and report.float_us > 0 and report.int8_us > 0
+    assert report.int8_cpu == X.cpu_instruction_set()
+    assert report.quantization == X.QUANT_OPTIONS.metadata()
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     meta = sess.get_modelmeta().custom_metadata_map
     assert meta["action_nvec"] == "5,2" and "int8" in meta["quantization"]
+    assert meta["quantization_options"] == report.quantization
+    assert meta["int8_check_cpu"] == report.int8_cpu and meta["int8_check_steps"] == "60"
+    assert float(meta["int8_max_logit_error"]) == pytest.approx(report.max_logit_error, abs=1e-6)
     assert any(n.op_type == "MatMulInteger" for n in _graph_nodes(path))
-    assert "int8" in report.format()
+    text = report.format()
+    assert "int8" in text and f"checked on {report.int8_cpu}" in text
     policy = R.OnnxPolicy(path)
     assert policy.act(np.zeros(OBS_DIM, np.float32)).shape == (2,)
 
 
 def _graph_nodes(path: Path) -> list[Any]:
-    import onnx
-
     return list(onnx.load(str(path)).graph.node)
 
 
+@pytest.mark.xdist_group("export_tiny_run")
 def test_int8_export_refused_by_a_tight_bound_writes_nothing(
     tiny_run: Path, tmp_path: Path
 ) -> None:
     path = tmp_path / "policy.onnx"
     path.write_bytes(b"previous model")
-    with pytest.raises(X.ExportError, match=r"int8 model refused, nothing written.*logit error"):
+    refused = r"int8 model refused, nothing written.*logit error.*checked on .*instruction set"
+    with pytest.raises(X.ExportError, match=refused):
         X.export_onnx(tiny_run, path, int8=True, check_steps=5, max_logit_error=0.0)
     assert path.read_bytes() == b"previous model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.onnx"]  # no temporary left
 
 
+@pytest.mark.xdist_group("export_tiny_run")
 def test_main_export_prints_the_report(
     tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
