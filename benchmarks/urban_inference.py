@@ -35,20 +35,20 @@ def _graph_times(run: Path, sizes: list[int], tmp: Path) -> dict[str, dict[str, 
     import onnx
 
     from stigmax.export import (
-        _quantize,
-        _to_numpy,
         actor_spec,
         build_onnx_model,
         float_nodes,
+        quantize,
         session,
         time_per_robot,
+        to_numpy,
     )
     from stigmax.training import load_run
 
     setup, ts = load_run(run)
     env = setup.env
     local_dim, msg_dim, _ = env.graph_layout
-    params = _to_numpy(ts.actor_params)
+    params = to_numpy(ts.actor_params)
     out: dict[str, dict[str, float]] = {}
     for n in sizes:
         width = local_dim + msg_dim + 3 * n
@@ -56,7 +56,7 @@ def _graph_times(run: Path, sizes: list[int], tmp: Path) -> dict[str, dict[str, 
         model = build_onnx_model(spec, params)
         src, dst = tmp / f"gcn{n}.onnx", tmp / f"gcn{n}_int8.onnx"
         onnx.save(model, str(src))
-        _quantize(src, dst, float_nodes(spec))
+        quantize(src, dst, float_nodes(spec))
         out[str(n)] = {
             "float_us": 1e6 * time_per_robot(session(str(src)), width, spec.state_size),
             "int8_us": 1e6 * time_per_robot(session(str(dst)), width, spec.state_size),

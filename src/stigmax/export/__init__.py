@@ -69,7 +69,3 @@ __all__ = [
     "time_per_robot",
     "to_numpy",
 ]
-
-# The old module's private names that benchmarks/urban_inference.py imports.
-_quantize = quantize
-_to_numpy = to_numpy
