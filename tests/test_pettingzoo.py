@@ -14,9 +14,14 @@ from flax import struct
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import stigmax
+from fast_jit import fast_jit
 from stigmax.core.env import EnvState, MultiAgentEnv
 from stigmax.core.spaces import Box, Discrete, Space
+from stigmax.wrappers import pettingzoo as pz
 from stigmax.wrappers.pettingzoo import PettingZooParallelEnv
+
+# One worker runs the module: every env's adapter functions are compiled once and shared by its tests.
+pytestmark = pytest.mark.xdist_group("pettingzoo")
 
 # ---------------------------------------------------------------------------- a tiny env
 
@@ -128,18 +133,27 @@ def _registered_ids() -> list[Any]:
 _ENVS: dict[str, MultiAgentEnv] = {}
 
 
+def _small_overrides(case: str) -> dict[str, Any]:
+    """The first of :data:`_SMALL_OVERRIDES` (with the env's extras) that ``case`` accepts."""
+    for overrides in _SMALL_OVERRIDES:
+        overrides = {**overrides, **_SMALL_EXTRA.get(case, {})}
+        try:
+            stigmax.make(case, **overrides)
+        except ValueError:
+            continue
+        return overrides
+    raise AssertionError(f"{case} accepts none of {_SMALL_OVERRIDES}")
+
+
 def _env(case: str) -> MultiAgentEnv:
-    """One env object per case for the whole module, so adapters share their compiled functions."""
+    """One env object per case for the whole module, so adapters share their compiled functions.
+    A registered scenario is built by the adapter from its id (``PettingZooParallelEnv(env_id,
+    **overrides)``), so every test on it goes through that path too."""
     if case not in _ENVS:
         if case.startswith("tiny-"):
             _ENVS[case] = TinyEnv(action=case.removeprefix("tiny-"))
         else:
-            for overrides in _SMALL_OVERRIDES:
-                try:
-                    _ENVS[case] = stigmax.make(case, **overrides, **_SMALL_EXTRA.get(case, {}))
-                    break
-                except ValueError:
-                    continue
+            _ENVS[case] = PettingZooParallelEnv(case, **_small_overrides(case)).env
     return _ENVS[case]
 
 
@@ -196,6 +210,98 @@ def test_observations_in_space_and_episode_ends(case: str) -> None:
         if not env.agents:
             break
     assert not env.agents, "the episode never ended"
+
+
+@pytest.mark.parametrize("case", ["tiny-discrete", "tiny-box", "foraging-v0"])
+def test_observations_and_rewards_are_the_raw_envs_agent_by_agent(
+    case: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A whole episode through the adapter against the scenario's own ``reset_env``/``step_env`` fed
+    the keys and actions the adapter used: each agent's observation, reward, termination and
+    truncation on every step, the last one included (tiny-v0's agents die on a schedule).
+
+    The raw env is unmasked; the adapter follows the JAX API's masking, so an agent that dies on a
+    step observes zeros there, and it is reported terminated."""
+    keys: list[Any] = []
+    sent: list[np.ndarray] = []
+    reset, step = pz._reset, pz._step
+
+    def spy_reset(static: Any, key: Any, params: Any) -> Any:
+        keys.append(key)
+        return reset(static, key, params)
+
+    def spy_step(static: Any, key: Any, state: Any, actions: Any, params: Any) -> Any:
+        keys.append(key)
+        sent.append(np.asarray(actions))
+        return step(static, key, state, actions, params)
+
+    monkeypatch.setattr(pz, "_reset", spy_reset)
+    monkeypatch.setattr(pz, "_step", spy_step)
+    adapter = PettingZooParallelEnv(_env(case))
+    env, params = adapter.env, adapter.params
+    raw_reset, raw_step = fast_jit(env.reset_env), fast_jit(env.step_env)
+    slot = {a: i for i, a in enumerate(adapter.possible_agents)}
+    tol = {"rtol": 1e-5, "atol": 1e-5}  # two compiled programs may round a float op differently
+
+    obs, _ = adapter.reset(seed=7)
+    raw_obs, state = raw_reset(keys[-1], params)
+    alive = np.asarray(env.alive_of(state))
+    assert adapter.agents == [a for a in adapter.possible_agents if alive[slot[a]]]
+    for agent in adapter.agents:
+        np.testing.assert_allclose(obs[agent], np.asarray(raw_obs)[slot[agent]], **tol)
+    steps, died = 0, 0
+    while adapter.agents:
+        live = list(adapter.agents)
+        actions = {a: adapter.action_space(a).sample() for a in live}
+        obs, rew, term, trunc, _ = adapter.step(actions)
+        steps += 1
+        act = sent[-1]
+        for a in live:  # what the env got is what the agents chose
+            np.testing.assert_array_equal(act[slot[a]], np.asarray(actions[a], act.dtype))
+        raw_obs, state, raw_rew, raw_term, raw_trunc, _ = raw_step(keys[-1], state, act, params)
+        raw_obs, raw_rew = np.asarray(raw_obs), np.asarray(raw_rew)
+        raw_term, raw_trunc = np.asarray(raw_term), np.asarray(raw_trunc)
+        alive = np.asarray(env.alive_of(state))
+        assert set(obs) == set(rew) == set(term) == set(trunc) == set(live)
+        for a in live:
+            i = slot[a]
+            want = raw_obs[i] if alive[i] else np.zeros_like(raw_obs[i])
+            np.testing.assert_allclose(obs[a], want, **tol, err_msg=f"{a}, step {steps}")
+            np.testing.assert_allclose(rew[a], raw_rew[i], **tol, err_msg=f"{a}, step {steps}")
+            assert term[a] == bool(raw_term[i] or not alive[i]), (a, steps)
+            assert trunc[a] == bool(raw_trunc[i]), (a, steps)
+            died += int(not alive[i])
+        ended = bool(np.all(raw_term | raw_trunc | ~alive))
+        assert ended == (not adapter.agents), steps  # the adapter ends the episode with the env
+    horizon = int(getattr(params, "max_steps", 0) or env.max_steps)
+    assert 1 < steps <= horizon
+    if case.startswith("tiny-"):
+        assert steps == horizon and died == 2  # agent_1 dies on step 3, agent_3 on step 5
+
+
+def test_an_env_id_builds_the_scenario_and_bad_arguments_are_named() -> None:
+    adapter = PettingZooParallelEnv("foraging-v0", num_agents=4)
+    want = stigmax.make("foraging-v0", num_agents=4)
+    assert type(adapter.env) is type(want) and adapter.env.config == want.config
+    assert adapter.possible_agents == [f"agent_{i}" for i in range(4)]
+    assert adapter.metadata["name"] == "foraging-v0"
+    # Every registered case of this module is built this way (_env) and passes the API and seed
+    # tests above.
+    with pytest.raises(
+        ValueError, match=r"unknown env id 'foraging-v9'; registered: .*foraging-v0"
+    ):
+        PettingZooParallelEnv("foraging-v9")
+    with pytest.raises(ValueError, match=r"unknown key 'num_agent'.*num_agents"):
+        PettingZooParallelEnv("foraging-v0", num_agent=4)
+    with pytest.raises(
+        TypeError,
+        match=r"'env' must be a stigmax MultiAgentEnv or a registered env id .*got dict",
+    ):
+        PettingZooParallelEnv({"env": "foraging-v0"})  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match=r"got PettingZooParallelEnv"):
+        PettingZooParallelEnv(adapter)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"overrides \['num_agents'\] are for an env id"):
+        PettingZooParallelEnv(_env("tiny-discrete"), num_agents=4)
 
 
 # ---------------------------------------------------------------------------- adapter semantics
