@@ -31,6 +31,7 @@ from stigmax.nets.core import (
     activation_by_name,
     orthogonal,
 )
+from stigmax.nets.description import ActorDescription, NotExportable
 
 __all__ = [
     "DEFAULT_CNN_CHANNELS",
@@ -44,6 +45,7 @@ __all__ = [
     "RELU_GAIN",
     "VALUE_GAIN",
     "Actor",
+    "ActorDescription",
     "CategoricalHead",
     "ConvEncoder",
     "Critic",
@@ -53,6 +55,7 @@ __all__ = [
     "GaussianHead",
     "GraphEncoder",
     "MultiCategorical",
+    "NotExportable",
     "RecurrentActor",
     "RecurrentCritic",
     "ResetGRU",
