@@ -1,5 +1,6 @@
-"""Test-wide setup: one persistent JAX compilation cache shared by all pytest workers; registration
-fixtures that undo themselves; and the tiny trained runs that tests needing *a* trained run share.
+"""Test-wide setup: light XLA options and one persistent JAX compilation cache for every pytest
+worker and what it starts; registration fixtures that undo themselves (and a check that no test
+leaves a registration behind); and the tiny trained runs that tests needing *a* trained run share.
 
 Registrations. The env registry (``stigmax.core.registry._REGISTRY``) and the policy registry
 (``stigmax.core.policy._POLICIES``) are process-wide: an entry a test registers by hand stays for
@@ -33,9 +34,19 @@ TESTS = Path(__file__).resolve().parent
 if str(TESTS) not in sys.path:  # toy_envs, fast_jit: importable whatever the rootdir
     sys.path.insert(0, str(TESTS))
 
-# $STIGMAX_CACHE picks another directory (an empty one measures a cold start: ``STIGMAX_CACHE=$(mktemp
-# -d) make test``).
-enable_compilation_cache(os.environ.get("STIGMAX_CACHE") or TESTS.parent / ".jax_cache")
+# Light XLA options for every program the tests compile, the package's own included: compiles are
+# most of the suite's time on a CPU, and these cut them to about a third (fast_jit.LIGHT_OPTIONS).
+# XLA reads XLA_FLAGS when JAX starts its backend, so this runs before anything computes; xdist
+# workers and test subprocesses inherit it. STIGMAX_TEST_XLA=full keeps XLA's default options.
+if os.environ.get("STIGMAX_TEST_XLA", "light") != "full":
+    import fast_jit
+
+    os.environ["XLA_FLAGS"] = fast_jit.with_light_flags(os.environ.get("XLA_FLAGS", ""))
+
+# The tests' compilation cache, also for what they start: the CLI, Ray workers and subprocesses
+# enable $STIGMAX_CACHE. Set it to use another directory (an empty one measures a cold start:
+# ``STIGMAX_CACHE=$(mktemp -d) make test``).
+enable_compilation_cache(os.environ.setdefault("STIGMAX_CACHE", str(TESTS.parent / ".jax_cache")))
 
 
 # ------------------------------------------------------------------------------------ registries
@@ -77,6 +88,32 @@ def registered_policy(name: str, factory: Callable[..., Any]) -> Iterator[str]:
             policy._POLICIES.pop(name, None)
         else:
             policy._POLICIES[name] = before
+
+
+@pytest.fixture(autouse=True)
+def _registries_are_left_as_found() -> Iterator[None]:
+    """Fails a test that leaves an env id or a policy name registered (or replaced) behind it, and
+    puts the tables back: registrations go through the fixtures below, or ``monkeypatch``."""
+    from stigmax.core import policy, registry
+
+    registry.load_scenarios()  # what discovery adds on first use is not the test's doing
+    policy.list_policies()
+    envs, policies = dict(registry._REGISTRY), dict(policy._POLICIES)
+    yield
+    changed = {
+        "env ids": sorted(set(envs) ^ set(registry._REGISTRY)) or None,
+        "policy names": sorted(set(policies) ^ set(policy._POLICIES)) or None,
+    }
+    changed = {k: v for k, v in changed.items() if v}
+    if not changed and (envs != registry._REGISTRY or policies != policy._POLICIES):
+        changed = {"entries": "replaced"}
+    for table, before in ((registry._REGISTRY, envs), (policy._POLICIES, policies)):
+        table.clear()  # put back, so one leak does not fail the tests after it
+        table.update(before)
+    assert not changed, (
+        f"the test changed the registries: {changed}; register through the conftest fixtures "
+        "(cue_env, reach_env, relay_env, register_env, register_policy), which undo it"
+    )
 
 
 def toy_env_spec(env_id: str) -> tuple[str, Callable[..., Any], str]:

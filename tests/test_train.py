@@ -54,6 +54,7 @@ def _per_agent(x, trainer):
     return np.asarray(x).reshape(x.shape[0], trainer.config.num_envs, trainer.num_agents)
 
 
+@pytest.mark.xdist_group("train_cue_rollout")
 def test_hidden_state_resets_on_the_previous_steps_done(cue_rollout):
     trainer, _, traj, episodes = cue_rollout
     reset = _per_agent(traj.reset, trainer)
@@ -65,6 +66,7 @@ def test_hidden_state_resets_on_the_previous_steps_done(cue_rollout):
     np.testing.assert_array_equal(reset[1:, :, 0], dones[:-1])
 
 
+@pytest.mark.xdist_group("train_cue_rollout")
 def test_gae_dones_are_terminations_and_truncations_are_separate(cue_rollout):
     trainer, _, traj, _ = cue_rollout
     term = _per_agent(traj.terminated, trainer)
@@ -82,6 +84,7 @@ def test_gae_dones_are_terminations_and_truncations_are_separate(cue_rollout):
     assert np.all(final[ends][:, 1] != 0.0)
 
 
+@pytest.mark.xdist_group("train_cue_rollout")
 def test_dead_agents_are_masked(cue_rollout):
     trainer, _, traj, _ = cue_rollout
     alive = _per_agent(traj.alive, trainer)
@@ -89,6 +92,7 @@ def test_dead_agents_are_masked(cue_rollout):
     assert np.all(_per_agent(traj.reward, trainer)[:, :, 0] == 0.0)
 
 
+@pytest.mark.xdist_group("train_cue_rollout")
 def test_chunks_replay_the_rollout_exactly(cue_rollout):
     """Training chunks started from the stored hidden states, with the chunk's own resets, give the
     log-probabilities and values recorded while acting: the reset convention holds end to end."""
@@ -404,7 +408,8 @@ SHARD_SCRIPT = textwrap.dedent(
 def test_sharded_training_on_two_cpu_devices_matches_one_device():
     tests, cache = Path(__file__).resolve().parent, jax.config.jax_compilation_cache_dir
     script = SHARD_SCRIPT.format(tests=str(tests), cache=cache, cfg=TINY)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    flags = os.environ.get("XLA_FLAGS", "")  # conftest's light options, if set
+    env = {**os.environ, "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2".strip()}
     out = subprocess.run(
         [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
     )
@@ -450,6 +455,7 @@ def reach_rollout():
     return trainer, ts, traj, episodes
 
 
+@pytest.mark.xdist_group("train_reach_rollout")
 def test_continuous_rollout_shapes_dtypes_and_clipping(reach_rollout):
     trainer, ts, traj, episodes = reach_rollout
     t, b = trainer.config.rollout_len, trainer.batch
@@ -476,6 +482,7 @@ def test_continuous_rollout_shapes_dtypes_and_clipping(reach_rollout):
     assert np.all(np.abs(lp_clipped - np.asarray(chunks["lp"]))[was_clipped] > 1e-4)
 
 
+@pytest.mark.xdist_group("train_reach_rollout")
 def test_continuous_update_metrics_are_finite(reach_rollout):
     trainer, ts, _, _ = reach_rollout
     new_ts, metrics = fast_jit(trainer.update)(ts)
