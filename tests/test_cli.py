@@ -11,6 +11,10 @@ import pytest
 
 from stigmax.cli import main, parse_overrides
 
+# One worker runs the module: its commands compile the same small foraging programs, which the
+# disk cache then shares.
+pytestmark = pytest.mark.xdist_group("cli")
+
 TINY = ["--set", "num_agents=4", "--set", "max_steps=12"]
 
 

@@ -22,6 +22,9 @@ from stigmax.algos.ddpg import (
 from test_sac import ENV, _oracle_and_random_returns
 from toy_envs import CueEnv, ReachEnv, offpolicy_config, train_in_chunks
 
+# One worker runs the module (its trainer compiles once) with every other user of ddpg_run.
+pytestmark = pytest.mark.xdist_group("ddpg_run")
+
 CONFIG = dict(
     num_envs=8,
     buffer_size=5_000,
@@ -223,7 +226,6 @@ def test_ddpg_learns_the_reach_task(trained):
 
 
 # ------------------------------------------------------------------------------------------ runner
-@pytest.mark.xdist_group("ddpg_run")
 def test_ddpg_runs_through_the_runner_and_loads_as_a_policy(reach_env, ddpg_run):
     import stigmax
     from stigmax.training import build, load_run
@@ -253,7 +255,6 @@ def test_ddpg_runs_through_the_runner_and_loads_as_a_policy(reach_env, ddpg_run)
         build({**config, "algorithm": "td3"})
 
 
-@pytest.mark.xdist_group("ddpg_run")
 def test_resume_continues_exactly_with_the_ou_noise_state(reach_env, ddpg_run, tmp_path):
     """6 updates straight (the shared run) equal 3 updates, a checkpoint, a resume in a new
     ``train`` call and 3 more, bit for bit: parameters, targets, optimisers, buffer, counters and

@@ -19,6 +19,9 @@ from stigmax.experiments import run as run_mod
 from stigmax.experiments.analysis import run_analysis, verdict
 from stigmax.experiments.spec import apply_quick, level_label
 
+# One worker runs the module: its cells share compiled evaluators (run._EVALUATORS, the disk cache).
+pytestmark = pytest.mark.xdist_group("experiments")
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ENV = {"num_agents": 4, "max_steps": 20, "grid_size": 16, "items_per_source": 4}
 

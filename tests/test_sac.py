@@ -30,6 +30,9 @@ from stigmax.algos.sac import (
 )
 from toy_envs import CueEnv, ReachEnv, train_in_chunks
 
+# One worker runs the module: its trainer (``trained``) is compiled and trained once.
+pytestmark = pytest.mark.xdist_group("sac")
+
 ENV = dict(num_agents=3, dead_agents=1, max_steps=20, reach_radius=0.1)
 CONFIG = dict(
     num_envs=8,
