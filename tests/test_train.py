@@ -134,9 +134,10 @@ def test_recurrent_mappo_learns_the_cue_memory_task(recurrent):
 
     A policy that learned nothing scores 0.5 (the cue is a fair coin), the feed-forward optimum 0.6.
     The late score is the mean over the last 10 updates' 640 episodes (6,400 agent-steps): its
-    standard deviation is at most 0.011 for a policy that ignores the cue (0.006 for one that
-    samples evenly), so the bound 0.56 is more than 5 standard deviations above chance. The first
-    step is read off the trained actor directly: the cue's own action is near-certain.
+    standard deviation is at most 0.011 (later steps all guessed alike within an episode; 0.006 if
+    sampled evenly), so the bound 0.55, halfway, is 4.5 standard deviations from either. The first
+    step is read off the trained actor directly: the cue's own action is near-certain (an untrained
+    actor gives it 0.5).
     """
     from stigmax.policies.learned import LearnedPolicy
 
@@ -150,7 +151,7 @@ def test_recurrent_mappo_learns_the_cue_memory_task(recurrent):
     if recurrent:
         assert late > 0.9, late
     else:
-        assert 0.56 < late < 0.66, late  # learns the first step only
+        assert 0.55 < late < 0.66, late  # learns the first step only
     # First step (obs [first, cue, time] = [1, +-1, 0]): the probability of acting with the cue.
     policy = LearnedPolicy(env, train.trainer.actor, ts.actor_params, deterministic=False)
     obs = jnp.array([[1.0, 1.0, 0.0], [1.0, -1.0, 0.0]])
