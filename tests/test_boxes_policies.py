@@ -19,8 +19,8 @@ import stigmax
 from fast_jit import fast_jit
 from stigmax.evaluation.rollout import make_evaluate
 from stigmax.policies import Policy, list_policies, make_policy
-from stigmax.scenarios.boxes.env import NUM_OBS, OBS
 from stigmax.scenarios.boxes import baselines as B
+from stigmax.scenarios.boxes.env import NUM_OBS, OBS
 
 N = 8
 ENV = stigmax.make(

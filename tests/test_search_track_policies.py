@@ -17,13 +17,13 @@ import stigmax
 from fast_jit import fast_jit
 from stigmax.evaluation.rollout import evaluate, rollout_states
 from stigmax.policies import list_policies, make_policy
+from stigmax.scenarios.search_track import env as S
 from stigmax.scenarios.search_track.baselines import (
     GreedySearchPolicy,
     own_cells,
     ping_pong,
     sweep_waypoints,
 )
-from stigmax.scenarios.search_track import env as S
 
 N, G = 2, 12
 ENV = stigmax.make("search-track-v0", grid_size=G, num_agents=N, num_targets=2, max_steps=60)
