@@ -2,7 +2,7 @@
 # boxes-v0's search sub-task. Every robot drives its own wheels from its own observation (shared
 # parameters, local critic: IPPO) and earns eq. 1-2: the change in its front light readings LS0
 # and LS7 plus 1.1 while either passes FindThreshold 0.85. Nothing is gripped in this sub-task;
-# in the whole task the FSM (stigmax.scenarios.boxes.baselines.BoxesFSM) hands over to its scripted Gripping
+# in the whole task the FSM (stigmax.policies.boxes.BoxesFSM) hands over to its scripted Gripping
 # as soon as a front reading passes the threshold.
 #
 # Feed-forward actor and critic (the document's fig. 3: "fully connected layers"; it gives no
