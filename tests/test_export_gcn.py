@@ -22,7 +22,7 @@ from stigmax import export as X
 from stigmax.core.spaces import Box
 from stigmax.export import verify as V
 from stigmax.nets import Actor
-from toy_envs import RelayEnv
+from toy_envs import RELAY_MAPPO, RelayEnv
 
 LOCAL, MSG, N, H = 4, 3, 5, 8
 F = LOCAL + MSG + 3 * N
@@ -170,25 +170,6 @@ def relay_setup(num_agents: int) -> SimpleNamespace:
     return SimpleNamespace(env=env, trainer=trainer)
 
 
-RELAY_MAPPO = dict(
-    num_envs=8,
-    rollout_len=8,
-    chunk_len=4,
-    epochs=4,
-    num_minibatches=2,
-    hidden=16,
-    mlp_layers=3,
-    recurrent=False,
-    layer_norm=False,
-    actor_lr=1e-2,
-    critic_lr=1e-2,
-    ent_coef=0.0,
-    total_env_steps=8 * 8 * 20,
-    encoder="gcn",
-    critic="local",
-)
-
-
 @pytest.fixture(scope="module")
 def trained_relay() -> SimpleNamespace:
     """A 3-round graph-encoder actor trained by MAPPO on the relay task (3 agents, 20 updates,
@@ -197,7 +178,10 @@ def trained_relay() -> SimpleNamespace:
     a flipped action or a logit error of a few percent means the int8 model is wrong."""
     from stigmax.algos.mappo import MAPPO, make_config
 
-    trainer = MAPPO(RelayEnv(num_agents=3, max_steps=4), make_config(RELAY_MAPPO))
+    trainer = MAPPO(
+        RelayEnv(num_agents=3, max_steps=4),
+        make_config({**RELAY_MAPPO, "encoder": "gcn", "mlp_layers": 3}),
+    )
     ts, metrics = jax.jit(lambda k: trainer.run(trainer.init(k), trainer.num_updates))(
         jax.random.key(0)
     )

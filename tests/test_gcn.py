@@ -12,7 +12,7 @@ import pytest
 from stigmax.algos.mappo import MAPPO, default_networks, make_config, swarm_minibatch_indices
 from stigmax.nets import FeedForwardActor, GraphEncoder
 from stigmax.policies.learned import LearnedPolicy
-from toy_envs import CueEnv, RelayEnv
+from toy_envs import RELAY_MAPPO, CueEnv, RelayEnv
 
 LOCAL, MSG, N, H = 3, 2, 5, 8
 F = LOCAL + MSG + 3 * N
@@ -188,26 +188,9 @@ def test_mappo_gcn_networks_and_config_errors():
     MAPPO(env, make_config({**cfg.__dict__, "encoder": "mlp"}))  # fine without a graph encoder
 
 
-RELAY = dict(
-    num_envs=8,
-    rollout_len=8,
-    chunk_len=4,
-    epochs=4,
-    num_minibatches=2,
-    hidden=16,
-    mlp_layers=1,
-    recurrent=False,
-    layer_norm=False,
-    actor_lr=1e-2,
-    critic_lr=1e-2,
-    ent_coef=0.0,
-    total_env_steps=8 * 8 * 20,
-)
-
-
 def _relay_hits(encoder: str) -> tuple[float, float]:
     env = RelayEnv(num_agents=3, max_steps=4)
-    trainer = MAPPO(env, make_config({**RELAY, "encoder": encoder, "critic": "local"}))
+    trainer = MAPPO(env, make_config({**RELAY_MAPPO, "encoder": encoder}))
     _ts, metrics = jax.jit(lambda k: trainer.run(trainer.init(k), trainer.num_updates))(
         jax.random.PRNGKey(0)
     )

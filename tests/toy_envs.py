@@ -372,3 +372,24 @@ def offpolicy_config(algorithm: str, **algo: Any) -> dict[str, Any]:
         },
         "run": {**RUN_SETTINGS, "progress": False},
     }
+
+
+RELAY_MAPPO = dict(
+    num_envs=8,
+    rollout_len=8,
+    chunk_len=4,
+    epochs=4,
+    num_minibatches=2,
+    hidden=16,
+    mlp_layers=1,
+    recurrent=False,
+    layer_norm=False,
+    actor_lr=1e-2,
+    critic_lr=1e-2,
+    ent_coef=0.0,
+    total_env_steps=8 * 8 * 20,
+    critic="local",
+)
+"""Feed-forward MAPPO on the relay task (20 updates, local critic): an MLP stays at chance, a
+graph encoder learns to copy its ring neighbour's bit. Add ``encoder`` (and ``mlp_layers`` for
+more message rounds)."""
