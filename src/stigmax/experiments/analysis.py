@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from stigmax.experiments import stats
-from stigmax.experiments.spec import level_label
+from stigmax.experiments.design import level_label
 
 #: Why each test is the right one, for the report.
 WHY = {
@@ -300,7 +300,7 @@ def _iqm(
     return result, summary, checks
 
 
-_TESTS: dict[str, Any] = {
+TESTS: dict[str, Any] = {
     "anova1": _anova1,
     "anova2": _anova2,
     "welch": _welch,
@@ -327,9 +327,9 @@ def run_analysis(frame: Any, spec: Mapping[str, Any], alpha: float) -> dict[str,
     if frame.empty:
         raise ValueError(f"analysis {test}: metric {metric!r} has no finite value in these rows")
     expect = spec.get("expect")
-    if test not in _TESTS:  # pragma: no cover - the spec parser rejects unknown tests
+    if test not in TESTS:  # pragma: no cover - the spec parser rejects unknown tests
         raise ValueError(f"unknown test {test!r}")
-    result, summary, checks = _TESTS[test](frame, metric, spec, alpha, expect)
+    result, summary, checks = TESTS[test](frame, metric, spec, alpha, expect)
     if missing:
         summary += f" ({missing} episodes without a value left out)"
     out = {"spec": dict(spec), "result": result, "checks": checks, "summary": summary}

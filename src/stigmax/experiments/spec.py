@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from stigmax.core import params as P
+from stigmax.experiments.analysis import TESTS as ANALYSES
 from stigmax.experiments.design import (
     ALIASES,
     Cell,
@@ -66,7 +67,7 @@ CONTROLLER_KEYS = ("policy", "modules", "factors", "description", "env")
 STUDY_KEYS = ("name", "title", "question", "finding", "factors", "fixed", "metrics", "analyses")
 STUDY_KEYS += ("figures", "episodes", "notes")
 QUICK_KEYS = ("episodes", "training_seeds", "training_set", "levels", "studies")
-TESTS = ("anova1", "anova2", "welch", "wilcoxon", "spearman", "iqm")
+TESTS = tuple(ANALYSES)  # what analyses[].test may name: the tests analysis implements
 FIGURE_KINDS = ("bars", "lines", "paired", "training", "cumulative")
 FIGURE_KEYS = ("kind", "metric", "metrics", "x", "hue", "factor", "a", "b", "where", "title")
 FIGURE_KEYS += ("trainings", "prefix", "xlabel", "ylabel")
