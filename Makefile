@@ -9,7 +9,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench-sim venv chromium
+.PHONY: demo test lint bench-sim bench venv chromium
 
 venv: $(VENV)/.installed
 
@@ -49,3 +49,13 @@ lint: $(VENV)/.installed
 
 bench-sim: $(VENV)/.installed
 	$(BIN)/python benchmarks/bench_sim.py
+
+# The one-pass throughput tables (benchmarks/results/throughput.{json,md}): every scenario, the bare
+# kernel (../shared/bench), the peers (venvs made outside the repo by benchmarks/peers/install.py)
+# and every training preset. JAXMARL_REPO: a JaxMARL checkout, for its MAPPO-RNN baseline.
+# `make bench BENCH_ARGS=--quick` checks the pass end to end in minutes (its numbers mean nothing).
+JAXMARL_REPO ?=
+BENCH_ARGS ?=
+bench: $(VENV)/.installed
+	$(BIN)/python benchmarks/peers/install.py
+	$(BIN)/python benchmarks/throughput.py $(if $(JAXMARL_REPO),--jaxmarl-repo $(JAXMARL_REPO)) $(BENCH_ARGS)

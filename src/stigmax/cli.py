@@ -223,11 +223,31 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_SIM_OUT = "benchmarks/results/sim.json"
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    """``stigmax bench sim``: one scenario's grid, or ``--all`` scenarios beside the bare kernel."""
     from stigmax.evaluation import bench
 
     if args.what != "sim":
         raise SystemExit(f"unknown benchmark {args.what!r}; available: sim")
+    if args.envs_scale < 1:
+        raise ValueError(f"--envs-scale must be >= 1, got {args.envs_scale}")
+    if args.all:
+        if args.grid:
+            raise ValueError("--all runs the fixed suite; --grid is for one scenario")
+        out = Path(args.out if args.out != DEFAULT_SIM_OUT else "benchmarks/results/sim_all.json")
+        bench.report_all(
+            args.repeats,
+            out,
+            Path(args.kernel) if args.kernel else None,
+            timeout_s=args.timeout,
+            rounds=args.rounds,
+            envs_scale=args.envs_scale,
+            quick=args.quick,
+        )
+        return 0
     if args.grid:
         grid = bench.parse_grid(args.grid)
     else:
@@ -368,10 +388,27 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: sim")
     p.add_argument("what", choices=["sim"])
     p.add_argument("--env-id", default="foraging-v0")
-    p.add_argument("--quick", action="store_true", help="two small configurations only")
+    p.add_argument("--quick", action="store_true", help="small configurations only")
     p.add_argument("--grid", help="configurations as AGENTSxENVS,... (e.g. 8x1,32x64)")
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--out", default="benchmarks/results/sim.json")
+    p.add_argument(
+        "--out",
+        default=DEFAULT_SIM_OUT,
+        help="JSON (--all default: benchmarks/results/sim_all.json)",
+    )
+    p.add_argument(
+        "--all", action="store_true", help="every scenario's configurations and the bare kernel"
+    )
+    p.add_argument(
+        "--kernel",
+        default="../shared/bench",
+        help="directory of kernel_jax.py for --all ('' to skip the kernel)",
+    )
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds per configuration (--all)")
+    p.add_argument("--rounds", type=int, default=1, help="interleaved passes, medians kept (--all)")
+    p.add_argument(
+        "--envs-scale", type=int, default=1, help="multiply every --all batch (GPU: 64 -> 4,096)"
+    )
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="the main job: train, compare with the baselines, report")
