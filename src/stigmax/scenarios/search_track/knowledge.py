@@ -18,6 +18,7 @@ from stigmax.scenarios.search_track.types import (
     HOP_CAP,
     NEVER,
     NUM_SHARED,
+    TARGETS,
     SearchTrackParams,
     SearchTrackState,
 )
@@ -96,11 +97,16 @@ def sense(
         & alive[None, :]
         & ~jnp.eye(n, dtype=bool)
     )  # (N, N)
-    t_cells = one_hot_cells(targets, g, g)  # (T, H, W)
-    a_cells = one_hot_cells(pos, g, g)  # (N, H, W)
-    mark_t = jnp.any(seen_t[:, :, None, None] & t_cells[None], axis=1)
-    mark_a = jnp.any(seen_a[:, :, None, None] & a_cells[None], axis=1)
-    marks = jnp.stack([disc_t, mark_t, disc_a, mark_a], axis=1).astype(jnp.float32)
+    # The sensed targets' and allies' cells, written by a scatter of the (N, T) and (N, N) hits
+    # rather than as any(hit & one-hot cell) per map cell: XLA fuses the latter into every cell's
+    # computation, recomputing the moves and the hits H·W times.
+    empty = jnp.zeros_like(disc_t)
+    marks = jnp.stack([disc_t, empty, disc_a, empty], axis=1).astype(jnp.float32)
+    rows = jnp.arange(n)[:, None]
+    marks = marks.at[rows, TARGETS, targets[None, :, 1], targets[None, :, 0]].max(
+        seen_t.astype(jnp.float32)
+    )
+    marks = marks.at[rows, ALLIES, pos[None, :, 1], pos[None, :, 0]].max(seen_a.astype(jnp.float32))
     marks = jnp.concatenate([marks, jnp.zeros((1, NUM_SHARED, g, g), jnp.float32)])
     return marks, seen_t, disc_t
 
@@ -133,16 +139,23 @@ def knowledge_step(
     sent = comms.drop_messages(key, adj, params.message_loss)
     line_maps = comms.delay_push(state.line_maps, maps, sent)
     line_stamps = comms.delay_push(state.line_stamps, forwarded(stamps), sent)
-    heard_maps, received = comms.delay_read(line_maps, params.latency)
-    heard_stamps, _ = comms.delay_read(line_stamps, params.latency)
-    # Delayed maps have aged since they were sent.
-    age = jnp.clip(params.latency, 0, max_latency).astype(jnp.float32)
-    heard_maps = heard_maps * jnp.exp(-age / params.map_decay_tau)
-    maps = comms.max_merge(maps, received, heard_maps)
+    if max_latency == 0:
+        # The only slot is this step's push: what is heard is what was just sent, unaged (the
+        # same values delay_read returns, without reading them back from the buffer).
+        heard_maps, received, heard_stamps = maps, sent, forwarded(stamps)
+    else:
+        heard_maps, received = comms.delay_read(line_maps, params.latency)
+        heard_stamps, _ = comms.delay_read(line_stamps, params.latency)
+        # Delayed maps have aged since they were sent.
+        age = jnp.clip(params.latency, 0, max_latency).astype(jnp.float32)
+        heard_maps = heard_maps * jnp.exp(-age / params.map_decay_tau)
+    maps = comms.max_merge_by_sender(maps, received, heard_maps)
     new_stamps = comms.max_merge(stamps, received, heard_stamps)
     # A drone is not its own ally: clear its own cell, where others saw it.
     own_cell = jnp.concatenate([one_hot_cells(pos, g, g), jnp.zeros((1, g, g), bool)])
-    maps = maps.at[:, ALLIES].set(jnp.where(own_cell, 0.0, maps[:, ALLIES]))
+    # A select on the allies channel rather than ``.at[:, ALLIES].set``, which becomes a scatter.
+    is_allies = (jnp.arange(NUM_SHARED) == ALLIES)[None, :, None, None]
+    maps = jnp.where(own_cell[:, None] & is_allies, 0.0, maps)
 
     base_old, base_new = state.stamps[n], new_stamps[n]
     # A fresher detection time; the same time over fewer hops is not a new detection.
