@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stigmax.core.sensors import add_noise, raycast_agents, raycast_obstacles, raycast_walls
+from stigmax.core.sensors import add_noise, raycast_discs, raycast_obstacles, raycast_walls
 from stigmax.scenarios.flocking.geometry import drone_distances
 from stigmax.scenarios.flocking.types import (
     DRONE_RAYS,
@@ -48,17 +48,12 @@ def _rays(
     wall_d = raycast_walls(pos, angles, reach, size, size)
     obstacle_d = raycast_obstacles(pos, angles, state.obstacles, reach)
     nodes = jnp.concatenate([pos, state.leader_pos[None]], axis=0)
-    idx = jnp.broadcast_to(jnp.arange(n + 1, dtype=jnp.int32)[None], (n, n + 1))
-    not_self = idx != jnp.arange(n, dtype=jnp.int32)[:, None]
-    drone_d = raycast_agents(
-        pos,
-        angles,
-        nodes,
-        params.drone_radius,
-        node_alive,
-        params.r_sense,
-        exclude_self=False,
-        candidates=(idx, not_self),
+    not_self = jnp.arange(n + 1, dtype=jnp.int32)[None] != jnp.arange(n, dtype=jnp.int32)[:, None]
+    # Every drone is a candidate of every ray, so a per-origin visibility mask replaces the
+    # candidate lists of ``raycast_agents``: the same arithmetic without its (N, N + 1) gathers,
+    # which made the drone rays 5x slower (benchmarks/profile_flocking.py).
+    drone_d = raycast_discs(
+        pos, angles, nodes, params.drone_radius, node_alive[None] & not_self, params.r_sense
     )
     return wall_d, obstacle_d, drone_d
 
