@@ -91,3 +91,33 @@ def test_zero_latency_shortcut_equals_delay_line() -> None:
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
         else:
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _spf_direct(maps: np.ndarray, kernels: np.ndarray, w_s: float) -> np.ndarray:
+    """Φ by a float64 zero-padded correlation, cell by cell (the FFT's slow reference)."""
+    n, _, h, w = maps.shape
+    r = kernels.shape[-1] // 2
+    pad = np.pad(maps.astype(np.float64), ((0, 0), (0, 0), (r, r), (r, r)))
+    out = np.zeros((n, h, w))
+    for y in range(h):
+        for x in range(w):
+            win = pad[:, :, y : y + 2 * r + 1, x : x + 2 * r + 1]
+            t = np.sum(win[:, 1] * kernels[0], axis=(1, 2))
+            a = np.sum(win[:, 3] * kernels[1], axis=(1, 2))
+            out[:, y, x] = w_s * maps[:, 0, y, x] - t + a
+    return np.tanh(out)
+
+
+@pytest.mark.parametrize(("g", "radius"), [(4, 10), (9, 3), (16, 10)])
+def test_spf_field_one_fft_round_equals_direct_correlation(g: int, radius: int) -> None:
+    from stigmax.scenarios.search_track.spf import spf_field, spf_kernels
+
+    env = SearchTrackEnv(grid_size=g)
+    params = env.default_params.replace(
+        spf_target_radius=min(3.0, radius), spf_overlap_radius=2.0, comm_radius=float(radius)
+    )
+    maps = np.asarray(jax.random.uniform(jax.random.key(g), (3, 4, g, g))) ** 4
+    got = jax.jit(spf_field, static_argnums=2)(jnp.asarray(maps), params, radius)
+    kernels = np.asarray(spf_kernels(params, radius), np.float64)
+    want = _spf_direct(maps, kernels, float(params.spf_searched_weight))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=5e-6)

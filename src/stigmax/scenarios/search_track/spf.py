@@ -38,21 +38,44 @@ def spf_kernels(params: SearchTrackParams, radius: int) -> Array:
     return jnp.stack([k_t, repel + well]).astype(jnp.float32)
 
 
+def _fft_size(n: int, radius: int) -> int:
+    """The smallest 2·3·5·7-smooth length ``>= max(n + radius, 2·radius + 1)``.
+
+    ``n + radius`` is enough for a circular convolution to equal the zero-padded linear one on
+    the ``n`` output cells (what wraps around lands on the ``radius`` zero cells past the grid),
+    and ``2·radius + 1`` holds the kernel; smooth lengths are the FFT's fast ones.
+    """
+    size = max(n + radius, 2 * radius + 1)
+    while True:
+        m = size
+        for f in (2, 3, 5, 7):
+            while m % f == 0:
+                m //= f
+        if m == 1:
+            return size
+        size += 1
+
+
 def spf_field(maps: Array, params: SearchTrackParams, radius: int) -> Array:
     """Φ ``(N, H, W)`` of drones' merged maps ``(N, 4, H, W)``.
 
-    Both correlations go through the FFT on a grid padded to ``H + 2·radius``, so the circular
-    convolution equals the zero-padded linear one (the kernels are symmetric: convolution equals
-    correlation); the kernels' transforms are computed once under ``vmap`` with shared params.
+    Both correlations go through one FFT round: the two channels' transforms are weighted by the
+    kernels' (computed once under ``vmap`` with shared params) and summed, so one inverse
+    transform gives ``K_a ⊛ A − K_t ⊛ T``. The grid is padded to :func:`_fft_size` with the
+    kernels centred on cell 0, so the circular convolution equals the zero-padded linear one
+    on the grid (the kernels are symmetric: convolution equals correlation).
     """
     h, w = maps.shape[-2:]
-    size = (h + 2 * radius, w + 2 * radius)
-    kf = jnp.fft.rfft2(spf_kernels(params, radius), s=size)  # (2, Ph, Pw // 2 + 1)
+    size = (_fft_size(h, radius), _fft_size(w, radius))
+    kernels = spf_kernels(params, radius)  # (2, K, K), centre at [radius, radius]
+    k = kernels.shape[-1]
+    kernels = jnp.pad(kernels, ((0, 0), (0, size[0] - k), (0, size[1] - k)))
+    kernels = jnp.roll(kernels, (-radius, -radius), axis=(1, 2))
+    sign = jnp.asarray([-1.0, 1.0], jnp.float32)[:, None, None]
+    kf = jnp.fft.rfft2(kernels * sign)  # (2, Ph, Pw // 2 + 1): −K_t, +K_a
     x = jnp.stack([maps[:, TARGETS], maps[:, ALLIES]], axis=1)  # (N, 2, H, W)
-    y = jnp.fft.irfft2(jnp.fft.rfft2(x, s=size) * kf, s=size)[
-        ..., radius : radius + h, radius : radius + w
-    ]
-    phi = params.spf_searched_weight * maps[:, SEARCHED_TARGETS] - y[:, 0] + y[:, 1]
+    y = jnp.fft.irfft2(jnp.sum(jnp.fft.rfft2(x, s=size) * kf, axis=1), s=size)[..., :h, :w]
+    phi = params.spf_searched_weight * maps[:, SEARCHED_TARGETS] + y
     return jnp.tanh(phi).astype(jnp.float32)
 
 
