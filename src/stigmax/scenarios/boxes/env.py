@@ -275,7 +275,15 @@ class BoxesEnv(MultiAgentEnv[BoxesState, BoxesParams]):
         delivering = jnp.any((grip[:, None] == jnp.arange(b)[None, :]) & deliver[None, :], 1)
         nest = nest_terms(pos, heading, nest_of(params))
         path = state.path + jnp.sqrt(jnp.sum((pos - state.pos) ** 2, -1))
-        spot = random_spots(k_spot, b, jnp.max(radius) + 0.12, params, size)
+        if transport:
+            spot = random_spots(k_spot, b, jnp.max(radius) + 0.12, params, size)
+        else:
+            # Only a respawning box reads a spot: skip the 16 candidates per box without respawn.
+            spot = jax.lax.cond(
+                jnp.asarray(params.respawn),
+                lambda: random_spots(k_spot, b, jnp.max(radius) + 0.12, params, size),
+                lambda: jnp.zeros((b, 2), jnp.float32),
+            )
         moved = state.replace(
             time=state.time + 1,
             pos=pos,

@@ -49,10 +49,21 @@ def grippers(grip: Array, num_boxes: int) -> Array:
     return jnp.sum(one_hot, axis=0)
 
 
+def gripper_sum(one_hot: Array, values: Array) -> Array:
+    """``(B, 2)``: ``one_hot.T @ values`` for the ``(N, B)`` 0/1 gripper matrix and ``(N, 2)`` values,
+    as a masked sum over the robots.
+
+    A box has at most two grippers, so the sum has at most two nonzero terms and every order of
+    summation gives the same float as the matrix product; the product was a batched dot, which
+    XLA's CPU backend runs as a slow library call for these tiny shapes.
+    """
+    return jnp.sum(one_hot[:, :, None] * values[:, None, :], axis=0)
+
+
 def carrier_mean(grip: Array, pos: Array, count: Array) -> Array:
     """``(B, 2)`` mean position of each box's grippers (0 where none)."""
     one_hot = (grip[:, None] == jnp.arange(count.shape[0])[None, :]).astype(jnp.float32)
-    return (one_hot.T @ pos) / jnp.maximum(count, 1)[:, None]
+    return gripper_sum(one_hot, pos) / jnp.maximum(count, 1)[:, None]
 
 
 def carry_layout(
@@ -72,7 +83,7 @@ def carry_layout(
     front = pos + (params.robot_radius + params.small_box_radius) * jnp.stack(
         [jnp.cos(heading), jnp.sin(heading)], -1
     )
-    small_pos = (one_hot.T @ front) / jnp.maximum(count, 1.0)[:, None]
+    small_pos = gripper_sum(one_hot, front) / jnp.maximum(count, 1.0)[:, None]
     carried = jnp.where(box_big, count >= 2, count >= 1)
     new_pos = jnp.where(
         carried[:, None], jnp.where(box_big[:, None], mean_pos, small_pos), state_box_pos

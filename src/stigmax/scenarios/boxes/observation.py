@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from stigmax.core.sensors import add_noise, raycast_agents, raycast_discs, raycast_walls
+from stigmax.core.sensors import _FAR, _slab, add_noise
 from stigmax.scenarios.boxes.mechanics import (
     box_radius,
     emitting,
@@ -35,7 +35,43 @@ def light_readings(
     radius: Array,
     params: BoxesParams,
 ) -> Array:
-    """Noise-free normalized light readings ``(N, 8)`` (the light model of the docs page)."""
+    """Noise-free normalized light readings ``(N, 8)`` (the light model of the docs page).
+
+    ``cos(sensor − bearing)`` is expanded as ``cos s · cos b + sin s · sin b`` with the bearing's
+    cosine and sine read off the unit vector to the box, and the sum over boxes is a chain of
+    ``(N, 8)`` adds: on XLA's CPU backend the ``(N, 8, B)`` cosines, the ``atan2`` and a reduction
+    over the small last axis were most of the step. The readings match the direct formula
+    (:func:`light_readings_reference`) to float32 round-off (a few 1e-7).
+    """
+    dx = box_pos[None, :, 0] - pos[:, None, 0]  # (N, B)
+    dy = box_pos[None, :, 1] - pos[:, None, 1]
+    dist = jnp.sqrt(dx**2 + dy**2)
+    gap = jnp.maximum(dist - params.robot_radius - radius[None, :], 0.0)
+    fall = 1.0 / (1.0 + (gap / params.light_falloff) ** 2)
+    # atan2(0, 0) = 0: a box centred on the robot lies straight ahead.
+    safe = jnp.where(dist > 0, dist, 1.0)
+    cos_b = jnp.where(dist > 0, dx / safe, 1.0)
+    sin_b = jnp.where(dist > 0, dy / safe, 0.0)
+    sensor = heading[:, None] + jnp.asarray(LIGHT_ANGLES)[None, :]  # (N, 8)
+    cos_s, sin_s = jnp.cos(sensor), jnp.sin(sensor)
+    gain = (emit * intensity)[None, :] * fall  # (N, B)
+    total = jnp.zeros(sensor.shape, jnp.float32)
+    for b in range(box_pos.shape[0]):
+        lit = jnp.maximum(cos_s * cos_b[:, b : b + 1] + sin_s * sin_b[:, b : b + 1], 0.0)
+        total = total + lit * gain[:, b : b + 1]
+    return jnp.minimum(total, 1.0).astype(jnp.float32)
+
+
+def light_readings_reference(
+    pos: Array,
+    heading: Array,
+    box_pos: Array,
+    emit: Array,
+    intensity: Array,
+    radius: Array,
+    params: BoxesParams,
+) -> Array:
+    """:func:`light_readings` by the direct formula (the ``(N, 8, B)`` cosines); for tests."""
     dx = box_pos[None, :, 0] - pos[:, None, 0]  # (N, B)
     dy = box_pos[None, :, 1] - pos[:, None, 1]
     dist = jnp.sqrt(dx**2 + dy**2)
@@ -48,19 +84,70 @@ def light_readings(
     return jnp.minimum(jnp.sum(cos * gain, -1), 1.0).astype(jnp.float32)
 
 
+def _ray_discs(
+    fx: Array, fy: Array, r: Array, ok: Array, dx: Array, dy: Array, max_range: Array | float
+) -> Array:
+    """:func:`stigmax.core.sensors._ray_discs` with the minimum over the ``M`` discs taken as a
+    chain of ``(N, R)`` minima (bit-identical: a minimum does not depend on its order; XLA's CPU
+    backend is slow at reductions over a small last axis)."""
+    out = jnp.full(dx.shape, _FAR, jnp.float32)
+    for m in range(fx.shape[1]):
+        fxm, fym, rm = fx[:, m : m + 1], fy[:, m : m + 1], r[:, m : m + 1]
+        along = fxm * dx + fym * dy
+        perp = fxm * dy - fym * dx
+        disc = rm * rm - perp * perp
+        t = -along - jnp.sqrt(jnp.maximum(disc, 0.0))
+        inside = fxm * fxm + fym * fym <= rm * rm
+        hit = (disc >= 0.0) & (t >= 0.0)
+        dist = jnp.where(inside, 0.0, jnp.where(hit, t, _FAR))
+        out = jnp.minimum(out, jnp.where(ok[:, m : m + 1], dist, _FAR))
+    return jnp.minimum(out, max_range).astype(jnp.float32)
+
+
 def proximity(state: BoxesState, radius: Array, params: BoxesParams, size: float) -> Array:
     """IR readings ``(N, 8)``: ``1 − d / prox_range`` to the nearest wall, robot or solid box
-    (the robot's own gripped box excluded), noise-free."""
+    (the robot's own gripped box excluded), noise-free.
+
+    The arithmetic of :func:`~stigmax.core.sensors.raycast_walls`, ``raycast_agents`` and
+    ``raycast_discs``, with the ray directions' cosines and sines computed once for all three
+    (XLA recomputed them in each raycast's fusion, and a cosine costs 40-60 times a multiply on
+    this CPU): the readings are bit-identical to the three calls.
+    """
     pos, heading = state.pos, state.heading
     n, b = pos.shape[0], state.box_pos.shape[0]
+    rng = params.prox_range
     angles = heading[:, None] + jnp.asarray(LIGHT_ANGLES)[None, :]
-    d_wall = raycast_walls(pos, angles, params.prox_range, size, size)
-    alive = jnp.ones((n,), bool)
-    d_bot = raycast_agents(pos, angles, pos, params.robot_radius, alive, params.prox_range)
+    # The barrier keeps the (N, 8) directions one buffer instead of re-fused into each consumer.
+    dx, dy = jax.lax.optimization_barrier(
+        (jnp.cos(angles).astype(jnp.float32), jnp.sin(angles).astype(jnp.float32))
+    )
+    ox, oy = pos[:, 0:1], pos[:, 1:2]
+    _, tx = _slab(ox, dx, 0.0, size)
+    _, ty = _slab(oy, dy, 0.0, size)
+    d_wall = jnp.minimum(jnp.maximum(jnp.minimum(tx, ty), 0.0), rng).astype(jnp.float32)
+    bot_r = jnp.broadcast_to(jnp.asarray(params.robot_radius, jnp.float32), (n,))
+    others = jnp.arange(n, dtype=jnp.int32)
+    bot_ok = jnp.ones((n, n), bool) & (others[None, :] != others[:, None])
+    d_bot = _ray_discs(
+        ox - pos[None, :, 0],
+        oy - pos[None, :, 1],
+        jnp.broadcast_to(bot_r[None, :], (n, n)),
+        bot_ok,
+        dx,
+        dy,
+        rng,
+    )
     solid = (state.box_status == FREE) | (state.box_status == HELD)
     own = state.grip[:, None] == jnp.arange(b)[None, :]
-    d_box = raycast_discs(
-        pos, angles, state.box_pos, radius, solid[None, :] & ~own, params.prox_range
+    box_r = jnp.broadcast_to(jnp.asarray(radius, jnp.float32), (b,))[None, :] * jnp.ones((n, 1))
+    d_box = _ray_discs(
+        ox - state.box_pos[None, :, 0],
+        oy - state.box_pos[None, :, 1],
+        box_r,
+        solid[None, :] & ~own,
+        dx,
+        dy,
+        rng,
     )
     return 1.0 - jnp.minimum(jnp.minimum(d_wall, d_bot), d_box) / params.prox_range
 
