@@ -251,6 +251,7 @@ def main() -> None:
     peak = payload["matmul"]["peak_gflops"] if payload["matmul"] else None
     print()
     print(markdown(payload["results"], peak))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(Path(args.out), json.dumps(payload, indent=2))
     print(f"results: {args.out}")
 

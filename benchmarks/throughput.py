@@ -224,6 +224,7 @@ def main() -> None:
         "mappo_ours": mappo_ours,
         "jaxmarl_mappo_rnn": mappo_theirs,
     }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out, json.dumps(payload, indent=2))
     write_markdown(payload, args.out.with_suffix(".md"))
     log(f"results: {args.out} and {args.out.with_suffix('.md')}")

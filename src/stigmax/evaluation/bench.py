@@ -733,6 +733,7 @@ def report_all(
         "rows": [asdict(r) for r in rows],
         "ratios": ratios,
     }
+    out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps(payload, indent=2))
     print(f"results: {out}")
     return rows
