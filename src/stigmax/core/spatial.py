@@ -176,7 +176,15 @@ def _k_nearest(
     self_idx = jnp.arange(n, dtype=jnp.int32)
     kk = min(k, c)
     # Squared distance orders like distance, so the sqrt is only taken on the k winners.
-    vals, cols = jax.lax.top_k(jnp.where(within, -d2, -jnp.inf), kk)  # (N, kk)
+    neg = jnp.where(within, -d2, -jnp.inf)
+    if kk == 1:
+        # One neighbour: two plain max/min reductions (the first column holding the maximum, as
+        # top_k breaks ties) instead of top_k, which XLA on CPU runs as a sort of every row.
+        vals = jnp.max(neg, axis=1, keepdims=True)
+        col_ids = jnp.arange(c, dtype=jnp.int32)[None, :]
+        cols = jnp.min(jnp.where(neg == vals, col_ids, c - 1), axis=1, keepdims=True)
+    else:
+        vals, cols = jax.lax.top_k(neg, kk)  # (N, kk)
     valid = vals > -jnp.inf
     idx = cols.astype(jnp.int32) if cand is None else jnp.take_along_axis(cand, cols, axis=1)
     idx = jnp.where(valid, idx, self_idx[:, None])

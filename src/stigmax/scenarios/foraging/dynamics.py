@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from stigmax.core import arena, field, kinematics
 from stigmax.core.collisions import resolve_agent_collisions
 from stigmax.core.sensors import add_noise
-from stigmax.scenarios.foraging.observation import pairwise_sq_dist
+from stigmax.scenarios.foraging.observation import first_argmin, pairwise_sq_dist
 from stigmax.scenarios.foraging.types import (
     CARRIED,
     DELIVERED,
@@ -128,10 +128,15 @@ def move_items(
     # With state.food_dist (the same before moving) this gives the searcher's progress for shaping.
     food_now = jnp.sqrt(jnp.minimum(jnp.min(jnp.where(on_ground[None], d2, jnp.inf), axis=1), FAR2))
     reach = (d2 <= params.pickup_radius**2) & on_ground[None] & (now_alive & ~carrying)[:, None]
-    want = jnp.argmin(jnp.where(reach, d2, jnp.inf), axis=1)
+    want = first_argmin(jnp.where(reach, d2, jnp.inf))
     has_want = jnp.any(reach, axis=1)
     claim = has_want[:, None] & (want[:, None] == jnp.arange(num_items)[None])
-    winner = jnp.argmax(claim, axis=0)  # lowest claiming agent per item
+    # The lowest claiming agent per item (0 when none claims it, as argmax would give), by a plain
+    # min reduction: argmax is a slow scalar pair reduction on CPU.
+    n = pos.shape[0]
+    agent_ids = jnp.arange(n, dtype=jnp.int32)[:, None]
+    winner = jnp.min(jnp.where(claim, agent_ids, n), axis=0)
+    winner = jnp.where(winner < n, winner, 0)
     picked = has_want & (winner[want] == jnp.arange(pos.shape[0]))
     carried = jnp.where(picked, want, carried)
     status = status.at[jnp.where(picked, want, num_items)].set(CARRIED, mode="drop")

@@ -31,6 +31,19 @@ def pairwise_sq_dist(a: Array, b: Array) -> Array:
     return (a[:, 0, None] - b[None, :, 0]) ** 2 + (a[:, 1, None] - b[None, :, 1]) ** 2
 
 
+def first_argmin(x: Array, minimum: Array | None = None) -> Array:
+    """``jnp.argmin(x, axis=1)`` (the first column holding the row minimum) as two plain reductions.
+
+    XLA on CPU runs ``argmin`` as a scalar (value, index) pair reduction; a min, then the min of
+    the matching column numbers vectorises. ``minimum``: ``jnp.min(x, axis=1)`` if already known.
+    Rows must hold no NaN.
+    """
+    cols = x.shape[1]
+    m = jnp.min(x, axis=1) if minimum is None else minimum
+    ids = jnp.arange(cols, dtype=jnp.int32)[None, :]
+    return jnp.min(jnp.where(x == m[:, None], ids, cols - 1), axis=1)
+
+
 def _bearing(cos_h: Array, sin_h: Array, vec: Array) -> tuple[Array, Array]:
     """``(sin, cos)`` of the bearing of world vectors ``(N, 2)`` relative to the headings."""
     x = cos_h * vec[:, 0] + sin_h * vec[:, 1]
@@ -59,8 +72,8 @@ def _food_sensor(state: ForagingState, params: ForagingParams) -> tuple[Array, A
     d2 = pairwise_sq_dist(pos, state.items)
     ground = (state.item_status == ON_GROUND)[None]
     d2_ground = jnp.where(ground, d2, jnp.inf)
-    nearest = jnp.argmin(d2_ground, axis=1)
     f_d2 = jnp.min(d2_ground, axis=1)
+    nearest = first_argmin(d2_ground, f_d2)
     visible = d2_ground <= params.food_sense_radius**2
     seen = f_d2 <= params.food_sense_radius**2
     f_sin, f_cos = _bearing(cos_h, sin_h, state.items[nearest] - pos)
@@ -152,7 +165,7 @@ def global_state(
     used = jnp.maximum(jnp.sum(state.item_status != UNUSED), 1)
     d2 = pairwise_sq_dist(state.pos, state.items)
     d2 = jnp.where((state.item_status == ON_GROUND)[None], d2, jnp.inf)
-    nearest = jnp.argmin(d2, axis=1)
+    nearest = first_argmin(d2)
     any_ground = jnp.any(state.item_status == ON_GROUND)
     to_food = jnp.where(any_ground, state.items[nearest] - state.pos, 0.0) / size
     shared = jnp.stack(
