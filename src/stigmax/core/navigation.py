@@ -175,23 +175,31 @@ def geodesic(
     c = cell_index(nav, points)  # (P,)
     g = cell_index(nav, goals) if goal_cells is None else goal_cells
     r, col = c // cols, c % cols
-    off = jnp.asarray(_OFFSETS)
-    nr, nc = r[:, None] + off[None, :, 1], col[:, None] + off[None, :, 0]  # (P, 9)
-    inside = (nr >= 0) & (nr < rows) & (nc >= 0) & (nc < cols)
-    nb = jnp.clip(nr, 0, rows - 1) * cols + jnp.clip(nc, 0, cols - 1)
-    to_centre = centres[nb] - points[:, None, :]  # (P, 9, 2)
-    leg = jnp.sqrt(jnp.sum(to_centre**2, -1))
-    total = jnp.where(inside, leg + dist[nb, g[:, None]], 2 * UNREACHABLE)  # (P, 9)
-    # On a cell centre the own cell ties with the best neighbour (leg 0 + one step more) and would
-    # win the argmin with a zero direction: it loses ties (some neighbour is never longer).
-    best = jnp.argmin(total + jnp.where(jnp.arange(9) == 0, 1e-3, 0.0), axis=1)
-    length = jnp.min(total, axis=1)
+    # The nine candidates one at a time, ``(P,)`` arrays each, with a running minimum and argmin
+    # (the first minimum wins, as ``argmin``'s): the same floats as stacking them to ``(P, 9)``
+    # and reducing, without XLA CPU's slow reductions over a small last axis.
+    length = best_score = best_vec = None
+    for k, (ox, oy) in enumerate(_OFFSETS.tolist()):
+        nr, nc = r + oy, col + ox
+        inside = (nr >= 0) & (nr < rows) & (nc >= 0) & (nc < cols)
+        nb = jnp.clip(nr, 0, rows - 1) * cols + jnp.clip(nc, 0, cols - 1)
+        to_centre = centres[nb] - points  # (P, 2)
+        leg = jnp.sqrt(jnp.sum(to_centre**2, -1))
+        total = jnp.where(inside, leg + dist[nb, g], 2 * UNREACHABLE)
+        # On a cell centre the own cell ties with the best neighbour (leg 0 + one step more) and
+        # would win with a zero direction: it loses ties (some neighbour is never longer).
+        score = total + 1e-3 if k == 0 else total
+        if length is None:
+            length, best_score, best_vec = total, score, to_centre
+        else:
+            length = jnp.minimum(length, total)
+            better = score < best_score
+            best_score = jnp.where(better, score, best_score)
+            best_vec = jnp.where(better[:, None], to_centre, best_vec)
     to_goal = goals - points
     goal_len = jnp.sqrt(jnp.sum(to_goal**2, -1))
     here = c == g
-    vec = jnp.where(
-        here[:, None], to_goal, jnp.take_along_axis(to_centre, best[:, None, None], 1)[:, 0]
-    )
+    vec = jnp.where(here[:, None], to_goal, best_vec)
     norm = jnp.sqrt(jnp.sum(vec**2, -1, keepdims=True))
     direction = jnp.where(norm > 1e-6, vec / jnp.maximum(norm, 1e-6), 0.0)
     length = jnp.where(here, goal_len, jnp.minimum(length, UNREACHABLE))

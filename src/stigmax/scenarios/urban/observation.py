@@ -6,11 +6,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from stigmax.core.sensors import add_noise, raycast_discs, raycast_rects, raycast_walls
+from stigmax.core.sensors import _FAR, _ray_discs, _slab, add_noise
 from stigmax.scenarios.urban.actions import coarse_command, scripted_option
 from stigmax.scenarios.urban.routes import option_targets
 from stigmax.scenarios.urban.types import NEAR, UrbanParams, UrbanState
-from stigmax.scenarios.urban.world import Block, obstacles, pedestrian_pos, vehicle_pos
+from stigmax.scenarios.urban.world import Block, pedestrian_pos, vehicle_pos
 
 Array = jax.Array
 
@@ -30,14 +30,35 @@ def option_features(block: Block, state: UrbanState) -> Array:
 
 def lidar(key: Array, block: Block, state: UrbanState, params: UrbanParams, num_rays: int) -> Array:
     """``(N, num_rays)`` readings ``1 − d / lidar_range`` (plus noise, clipped to [0, 1]) against
-    buildings, walls, vehicles, pedestrians and the other alive robots."""
+    buildings, walls, vehicles, pedestrians and the other alive robots.
+
+    The arithmetic of :func:`~stigmax.core.sensors.raycast_walls`, ``raycast_rects`` and
+    ``raycast_discs``, with the rays' cosines and sines computed once for all three (XLA
+    recomputed them in each raycast's fusion; a cosine costs tens of multiplies on this CPU):
+    bit-identical to the three calls.
+    """
     n, num_v, num_p = state.pos.shape[0], state.veh_s.shape[0], state.ped_u.shape[0]
     angles = state.heading[:, None] + jnp.linspace(0, 2 * jnp.pi, num_rays, endpoint=False)
     rng = params.lidar_range
-    d = jnp.minimum(
-        raycast_walls(state.pos, angles, rng, block.size, block.size),
-        raycast_rects(state.pos, angles, obstacles(block), rng),
+    # The barrier keeps the (N, R) directions one buffer instead of re-fused into each consumer.
+    dx, dy = jax.lax.optimization_barrier(
+        (jnp.cos(angles).astype(jnp.float32), jnp.sin(angles).astype(jnp.float32))
     )
+    ox, oy = state.pos[:, 0:1], state.pos[:, 1:2]  # (N, 1)
+    _, tx = _slab(ox, dx, 0.0, block.size)
+    _, ty = _slab(oy, dy, 0.0, block.size)
+    d_wall = jnp.minimum(jnp.maximum(jnp.minimum(tx, ty), 0.0), rng).astype(jnp.float32)
+    d = d_wall
+    rc = jnp.asarray(block.rects)  # (M, 4), every building active
+    if rc.shape[0]:
+        tx_in, tx_out = _slab(ox[:, :, None], dx[:, :, None], rc[:, 0], rc[:, 2])  # (N, R, M)
+        ty_in, ty_out = _slab(oy[:, :, None], dy[:, :, None], rc[:, 1], rc[:, 3])
+        t_in = jnp.maximum(tx_in, ty_in)
+        t_out = jnp.minimum(tx_out, ty_out)
+        hit = jnp.ones((rc.shape[0],), bool) & (t_in <= t_out) & (t_out >= 0.0)
+        dist = jnp.where(hit, jnp.maximum(t_in, 0.0), _FAR)
+        d_rect = jnp.minimum(jnp.min(dist, axis=-1), rng).astype(jnp.float32)
+        d = jnp.minimum(d, d_rect)
     centres = jnp.concatenate([vehicle_pos(block, state), pedestrian_pos(block, state), state.pos])
     radii = jnp.concatenate(
         [
@@ -48,7 +69,10 @@ def lidar(key: Array, block: Block, state: UrbanState, params: UrbanParams, num_
     )
     others = state.alive[None, :] & ~jnp.eye(n, dtype=bool)
     visible = jnp.concatenate([jnp.ones((n, num_v + num_p), bool), others], 1)
-    d = jnp.minimum(d, raycast_discs(state.pos, angles, centres, radii, visible, rng))
+    m = centres.shape[0]
+    r = jnp.broadcast_to(jnp.asarray(radii, jnp.float32), (m,))[None, :] * jnp.ones((n, 1))
+    d_disc = _ray_discs(ox - centres[None, :, 0], oy - centres[None, :, 1], r, visible, dx, dy, rng)
+    d = jnp.minimum(d, d_disc)
     readings = add_noise(key, 1.0 - jnp.clip(d, 0.0, rng) / rng, params.lidar_noise)
     return jnp.clip(readings, 0.0, 1.0)
 

@@ -30,6 +30,52 @@ def message(block: Block, state: UrbanState) -> Array:
     ).astype(jnp.float32)
 
 
+def delay_push(line: comms.DelayLine, payload: Array, received: Array) -> comms.DelayLine:
+    """:func:`stigmax.core.comms.delay_push` by a select over the ``L`` slots (same result).
+
+    Under ``vmap`` the core's ``.at[head].set`` with a per-env head becomes a scatter, which
+    XLA's CPU backend runs element by element; ``L`` is 1 to 3 here, so a select is cheaper.
+    """
+    length = line.received.shape[0]
+    head = (line.head + 1) % length
+    slot = (jnp.arange(length) == head)[:, None, None]
+    return line.replace(
+        payloads=jnp.where(slot, payload.astype(line.payloads.dtype)[None], line.payloads),
+        received=jnp.where(slot, received[None], line.received),
+        head=head,
+        pushes=jnp.minimum(line.pushes + 1, length),
+    )
+
+
+def delay_read(line: comms.DelayLine, latency: Array) -> tuple[Array, Array]:
+    """:func:`stigmax.core.comms.delay_read` by a chain of selects instead of a gather."""
+    length = line.received.shape[0]
+    latency = jnp.clip(jnp.asarray(latency, jnp.int32), 0, length - 1)
+    slot = (line.head - latency) % length
+    payload, received = line.payloads[0], line.received[0]
+    for k in range(1, length):
+        payload = jnp.where(slot == k, line.payloads[k], payload)
+        received = jnp.where(slot == k, line.received[k], received)
+    return payload, received & (latency < line.pushes)
+
+
+def delay_read_fractional(
+    line: comms.DelayLine, latency: Array | float, key: Array
+) -> tuple[Array, Array]:
+    """:func:`stigmax.core.comms.delay_read_fractional` on :func:`delay_read` (same draws)."""
+    lat = jnp.clip(jnp.asarray(latency, jnp.float32), 0.0, float(line.max_latency))
+    lo = jnp.floor(lat).astype(jnp.int32)
+    hi = jnp.minimum(lo + 1, line.max_latency)
+    pay_lo, rec_lo = delay_read(line, lo)
+    pay_hi, rec_hi = delay_read(line, hi)
+    n = line.received.shape[1]
+    late = jax.random.uniform(key, (n,)) < (lat - lo)  # (N,) per sender
+    extra = (1,) * (pay_lo.ndim - 1)
+    payload = jnp.where(late.reshape((n, *extra)), pay_hi, pay_lo)
+    received = jnp.where(late[None, :], rec_hi, rec_lo)
+    return payload, received
+
+
 def exchange(
     k_loss: Array, k_lat: Array, block: Block, state: UrbanState, params: UrbanParams
 ) -> tuple[UrbanState, Array, Array]:
@@ -41,10 +87,8 @@ def exchange(
     talk = alive & (params.comm_rounds > 0)
     adj = comms.comm_graph(state.pos, talk, params.comm_range, obstacles=obstacles(block))
     sent = comms.drop_messages(k_loss, adj, params.packet_loss)
-    line = comms.delay_push(state.line, message(block, state), sent)
-    inbox, received = comms.delay_read_fractional(
-        line, params.latency_ms / 1000.0 / params.dt, k_lat
-    )
+    line = delay_push(state.line, message(block, state), sent)
+    inbox, received = delay_read_fractional(line, params.latency_ms / 1000.0 / params.dt, k_lat)
     received = received & alive[:, None] & alive[None, :]
     rate = params.link_quality_rate
     link_q = jnp.where(adj, (1 - rate) * state.link_q + rate * received, 0.0)

@@ -135,7 +135,11 @@ def cover(block: Block, covered: Array, pos: Array, alive: Array) -> Array:
     cell = block.size / gx
     ix = jnp.clip(jnp.floor(pos[:, 0] / cell).astype(jnp.int32), 0, gx - 1)
     iy = jnp.clip(jnp.floor(pos[:, 1] / cell).astype(jnp.int32), 0, gx - 1)
-    hit = jnp.zeros(block.cov_shape, bool).at[iy, ix].max(alive)
+    # Which cells hold an alive robot, by comparing every robot's cell with every cell: the same
+    # map as a scatter-max, which XLA's CPU backend runs element by element under vmap.
+    cells = jnp.arange(gx * gx, dtype=jnp.int32).reshape(block.cov_shape)
+    flat = iy * gx + ix
+    hit = jnp.any((flat[:, None, None] == cells[None]) & alive[:, None, None], axis=0)
     return covered | (hit & jnp.asarray(block.cov_free))
 
 
