@@ -251,19 +251,17 @@ def max_merge(maps: Array, received: Array, payload: Array | None = None) -> Arr
     return jnp.maximum(maps, heard)
 
 
-#: Up to this many senders :func:`max_merge_by_sender` unrolls its loop; beyond, a ``fori_loop``.
-_UNROLL_SENDERS = 32
-
-
 def max_merge_by_sender(maps: Array, received: Array, payload: Array | None = None) -> Array:
     """:func:`max_merge`, one sender at a time: the same result, without the ``(N, N, ...)`` array.
 
     On CPU, XLA stores :func:`max_merge`'s masked ``(N, N, ...)`` broadcast before reducing it over
     the senders (``N²`` times the map in memory traffic). This folds the senders into the result
-    one by one instead (``N`` passes over ``(N, ...)``, each fused), so it pays for large maps such
-    as ``search-track-v0``'s ``(4, H, W)`` grids. The maximum is exact: the result equals
-    :func:`max_merge`'s for all inputs without NaN (the order of maxima can only matter for the
-    sign of zeros of equal value and for NaN payloads).
+    one by one in a ``fori_loop`` instead (``N`` fused passes over ``(N, ...)``), which pays for
+    large maps such as ``search-track-v0``'s ``(4, H, W)`` grids. A loop rather than an unrolled
+    fold, because XLA fuses an unrolled fold with whatever computed ``payload`` and recomputes it
+    once per sender: in ``search-track-v0``'s step the loop was 2.5-3.9x faster (4 and 16 drones).
+    The maximum is exact: the result equals :func:`max_merge`'s for all inputs without NaN (the
+    order of maxima can only matter for the sign of zeros of equal value and for NaN payloads).
 
     Args:
         maps: ``(N, ...)`` each agent's map (float, int or bool).
@@ -277,19 +275,13 @@ def max_merge_by_sender(maps: Array, received: Array, payload: Array | None = No
         return max_merge(maps, received, payload)
     payload = maps if payload is None else payload.astype(maps.dtype)
     lowest = -jnp.inf if jnp.issubdtype(maps.dtype, jnp.floating) else jnp.iinfo(maps.dtype).min
-    n = received.shape[1]
     extra = (1,) * (maps.ndim - 1)
 
-    def fold(j: Array | int, out: Array) -> Array:
+    def fold(j: Array, out: Array) -> Array:
         heard = jnp.where(received[:, j].reshape((-1, *extra)), payload[j][None], lowest)
         return jnp.maximum(out, heard.astype(maps.dtype))
 
-    if n <= _UNROLL_SENDERS:
-        out = maps
-        for j in range(n):
-            out = fold(j, out)
-        return out
-    return jax.lax.fori_loop(0, n, fold, maps)
+    return jax.lax.fori_loop(0, received.shape[1], fold, maps)
 
 
 def message_bytes(received: Array, bytes_per_message: Array | float) -> tuple[Array, Array]:
