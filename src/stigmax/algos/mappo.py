@@ -426,13 +426,15 @@ class MAPPO:
             kl_coef=cfg.kl_coef,
         )
 
-    def update(self, ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
-        """One rollout of ``rollout_len`` steps in every env, then ``epochs`` PPO epochs on it."""
-        cfg = self.config
-        key, k_roll, k_train, k_reset = jax.random.split(ts.key, 4)
-        params = self.stage_params(ts.curriculum.stage)
-        runner, traj, last_value, episodes = self._rollout(ts, k_roll, params)
+    def _learn(
+        self, ts: TrainState, traj: Transition, last_value: Array, key: Array
+    ) -> tuple[tuple, dict[str, Array]]:
+        """The PPO part of an update: advantages, value-norm, ``epochs`` x minibatches of steps.
 
+        Returns ``((actor_params, critic_params, actor_opt, critic_opt, value_stats), metrics)``
+        with the learning metrics (losses, KLs, grad norms, value and advantage statistics).
+        """
+        cfg = self.config
         advantages, returns = self._advantages(traj, last_value, ts.value_stats)
         stats = ts.value_stats
         if cfg.value_norm:
@@ -483,8 +485,33 @@ class MAPPO:
 
         carry0 = (ts.actor_params, ts.critic_params, ts.actor_opt, ts.critic_opt)
         (actor_params, critic_params, actor_opt, critic_opt), (infos, norms) = jax.lax.scan(
-            epoch, carry0, jax.random.split(k_train, cfg.epochs)
+            epoch, carry0, jax.random.split(key, cfg.epochs)
         )
+        metrics = {
+            "policy_loss": jnp.mean(infos.policy_loss),
+            "value_loss": jnp.mean(infos.value_loss),
+            "entropy": jnp.mean(infos.entropy),
+            "approx_kl": jnp.mean(infos.approx_kl),
+            "reverse_kl": jnp.mean(infos.reverse_kl),
+            "clip_fraction": jnp.mean(infos.clip_fraction),
+            "grad_norm_actor": jnp.mean(norms[0]),
+            "grad_norm_critic": jnp.mean(norms[1]),
+            "value_mean": masked_mean(self._raw_value(stats, traj.value), traj.alive),
+            "advantage_std": jnp.sqrt(
+                masked_mean(
+                    jnp.square(advantages - masked_mean(advantages, traj.alive)), traj.alive
+                )
+            ),
+        }
+        return (actor_params, critic_params, actor_opt, critic_opt, stats), metrics
+
+    def update(self, ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
+        """One rollout of ``rollout_len`` steps in every env, then ``epochs`` PPO epochs on it."""
+        key, k_roll, k_train, k_reset = jax.random.split(ts.key, 4)
+        params = self.stage_params(ts.curriculum.stage)
+        runner, traj, last_value, episodes = self._rollout(ts, k_roll, params)
+        learned, metrics = self._learn(ts, traj, last_value, k_train)
+        actor_params, critic_params, actor_opt, critic_opt, stats = learned
 
         # Curriculum bookkeeping: finished episodes of this rollout enter the window, in time order.
         cstate = ts.curriculum
@@ -502,20 +529,7 @@ class MAPPO:
         n_done = jnp.sum(dones)
         episode_means = cur.episode_means(self.metric_names, records, dones)
         metrics = {
-            "policy_loss": jnp.mean(infos.policy_loss),
-            "value_loss": jnp.mean(infos.value_loss),
-            "entropy": jnp.mean(infos.entropy),
-            "approx_kl": jnp.mean(infos.approx_kl),
-            "reverse_kl": jnp.mean(infos.reverse_kl),
-            "clip_fraction": jnp.mean(infos.clip_fraction),
-            "grad_norm_actor": jnp.mean(norms[0]),
-            "grad_norm_critic": jnp.mean(norms[1]),
-            "value_mean": masked_mean(self._raw_value(stats, traj.value), traj.alive),
-            "advantage_std": jnp.sqrt(
-                masked_mean(
-                    jnp.square(advantages - masked_mean(advantages, traj.alive)), traj.alive
-                )
-            ),
+            **metrics,
             "reward_mean": masked_mean(traj.reward, traj.alive),
             "alive_share": jnp.mean(traj.alive.astype(jnp.float32)),
             "episodes": n_done.astype(jnp.float32),
