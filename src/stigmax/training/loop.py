@@ -8,9 +8,12 @@ continues exactly (``docs/training.md``).
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
+import json
 import time
-from collections.abc import Mapping
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +43,61 @@ def _host_means(metrics: Mapping[str, Any]) -> dict[str, float]:
         else:
             out[k] = float(arr.mean())
     return out
+
+
+@dataclasses.dataclass
+class _Compiled:
+    """One config's setup with its jitted programs, kept between :func:`train` calls.
+
+    ``build`` makes new trainer objects on every call, and a fresh ``jax.jit`` of a new object's
+    method traces and compiles again; reusing the objects of an identical config reuses the
+    compiled chunks, the init and the evaluator (their JAX caches are keyed on these objects).
+    """
+
+    setup: Setup
+    identity: tuple[Any, ...]  # the registry entries the setup was built from
+    init: Callable[..., Any]
+    runners: dict[int, Any] = dataclasses.field(default_factory=dict)
+    evaluators: dict[tuple[int, bool], Any] = dataclasses.field(default_factory=dict)
+
+
+_COMPILED: OrderedDict[str, _Compiled] = OrderedDict()
+_COMPILED_MAX = 8  # config keys kept (up to two per setup; each holds compiled programs)
+
+
+def _registry_identity(raw: Mapping[str, Any]) -> tuple[Any, ...]:
+    """The env and algorithm registry entries ``raw`` resolves to (a re-registration misses)."""
+    from stigmax.algos.base import get_algorithm
+    from stigmax.core.registry import spec
+
+    try:
+        return (spec(raw.get("env")), get_algorithm(raw.get("algorithm", "mappo")))
+    except (TypeError, ValueError):
+        return ()  # build raises the proper error
+
+
+def _compiled_setup(raw: Mapping[str, Any]) -> _Compiled:
+    """``build(raw)`` with its jitted programs, reused when the same config was trained before."""
+    try:
+        key = json.dumps(raw, sort_keys=True)
+    except (TypeError, ValueError):
+        key = None  # not plain data: no reuse
+    identity = _registry_identity(raw)
+    hit = _COMPILED.get(key) if key is not None else None
+    if hit is not None and len(hit.identity) == len(identity):
+        if all(a is b for a, b in zip(hit.identity, identity, strict=True)):
+            _COMPILED.move_to_end(key)
+            return hit
+    setup = build(raw)
+    entry = _Compiled(setup, identity, jax.jit(setup.phases[0].trainer.init))
+    if key is not None and identity:
+        _COMPILED[key] = entry
+        # A resumed run rebuilds from its written config.yaml: the same setup, under that key too.
+        written = yaml.safe_load(yaml.safe_dump(setup.config, sort_keys=False))
+        _COMPILED[json.dumps(written, sort_keys=True)] = entry
+        while len(_COMPILED) > _COMPILED_MAX:
+            _COMPILED.popitem(last=False)
+    return entry
 
 
 def make_policy_evaluator(setup: Setup, episodes: int, deterministic: bool) -> Any:
@@ -78,9 +136,10 @@ def _open_run(
     overrides: Mapping[str, Any] | None,
     out: str | Path | None,
     resume: str | Path | None,
-) -> tuple[Setup, Path]:
-    """The validated setup and the run directory: a resumed run's own, or a new one with its
-    resolved ``config.yaml`` written (refusing a directory that already holds a run)."""
+) -> tuple[_Compiled, Path]:
+    """The validated setup (with its compiled programs) and the run directory: a resumed run's own,
+    or a new one with its resolved ``config.yaml`` written (refusing a directory that already holds
+    a run)."""
     from stigmax.fileio import atomic_write_text
 
     overrides = dict(overrides or {})
@@ -92,20 +151,21 @@ def _open_run(
         if not (run_dir / CONFIG_FILE).is_file():
             raise ValueError(f"--resume {run_dir}: no {CONFIG_FILE} there; not a stigmax run")
         raw = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
-        return build(apply_overrides(raw, overrides)), run_dir
+        return _compiled_setup(apply_overrides(raw, overrides)), run_dir
     raw = (
         apply_overrides({**default_config(), **config}, overrides)
         if isinstance(config, Mapping)
         else load_config(config, overrides)
     )
-    setup = build(raw)
+    entry = _compiled_setup(raw)
+    setup = entry.setup
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     run_dir = Path(out) if out is not None else Path("runs") / f"{setup.config['env']}-{stamp}"
     if (run_dir / CONFIG_FILE).exists():
         raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or a new --out")
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / CONFIG_FILE, yaml.safe_dump(setup.config, sort_keys=False))
-    return setup, run_dir
+    return entry, run_dir
 
 
 def train(
@@ -132,20 +192,24 @@ def train(
     from stigmax.training.checkpoint import Checkpointer
     from stigmax.training.runlog import MetricsLog, Progress, TensorBoardLog, check_finite
 
-    setup, run_dir = _open_run(config, overrides, out, resume)
+    entry, run_dir = _open_run(config, overrides, out, resume)
+    setup = entry.setup
     trainer, rc = setup.trainer, setup.run
-    evaluate = make_policy_evaluator(setup, rc.eval_episodes, rc.eval_deterministic)
+    eval_key = (rc.eval_episodes, rc.eval_deterministic)
+    if eval_key not in entry.evaluators:
+        entry.evaluators[eval_key] = make_policy_evaluator(setup, *eval_key)
+    evaluate = entry.evaluators[eval_key]
+    runners = entry.runners
     lead = setup.env.default_metric  # shown beside the return on the progress bar
     chunk = rc.log_every
     ckpt_every = -(-rc.checkpoint_every // chunk) * chunk
-    runners: dict[int, Any] = {}
     key = jax.random.PRNGKey(rc.seed)
 
     with Checkpointer(run_dir / CHECKPOINT_DIR, max_to_keep=rc.keep_checkpoints) as ckpt:
         start = ckpt.latest_step() if resume is not None else None
         phase = 0
         if start is None:
-            ts = jax.jit(setup.phases[0].trainer.init)(key)
+            ts = entry.init(key)
         else:
             phase = int(ckpt.restore_metadata(start).get("phase", 0))
             template = jax.eval_shape(setup.phases[phase].trainer.init, key)
