@@ -4,8 +4,8 @@ Every scenario and wrapper implements two pure functions, ``reset_env`` and ``st
 adds what all of them share, written and tested once:
 
 * **auto-reset** from a freshly sampled state when an episode ends (:meth:`MultiAgentEnv.step`), and a
-  batched variant (:meth:`MultiAgentEnv.step_batch`) that samples resets only on the steps where at least
-  one environment of the batch ended, instead of on every step as a ``vmap`` of ``step`` must;
+  batched variant (:meth:`MultiAgentEnv.step_batch`) that resets only the environments that ended,
+  instead of all of them on every step as a ``vmap`` of ``step`` must;
 * the **alive mask**: agents that are lost observe zeros, earn nothing and are reported as terminated;
 * the split between ``terminated`` (task end or death) and ``truncated`` (time limit), per agent.
 
@@ -53,15 +53,6 @@ class EnvState:
 StateT = TypeVar("StateT")
 ParamsT = TypeVar("ParamsT")
 StepOut = tuple[Array, Any, Array, Array, Array, dict[str, Any]]
-
-
-def _select(pred: Array, a: Any, b: Any) -> Any:
-    """Picks ``a`` where ``pred`` (leading batch axis) else ``b``, leaf by leaf."""
-
-    def sel(x: Array, y: Array) -> Array:
-        return jnp.where(pred.reshape(pred.shape + (1,) * (x.ndim - pred.ndim)), x, y)
-
-    return jax.tree_util.tree_map(sel, a, b)
 
 
 class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
@@ -243,9 +234,9 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
     ) -> StepOut:
         """Steps a batch of environments; identical to ``vmap(step)`` but resets only when needed.
 
-        Under ``vmap``, the ``lax.cond`` in :meth:`step` becomes a select that samples a reset on every
-        step. Here the condition is whether *any* environment of the batch ended, a scalar, so the
-        reset is skipped on the (usual) steps where none did.
+        Under ``vmap``, the ``lax.cond`` in :meth:`step` becomes a select that samples a reset of every
+        environment on every step. Here only the environments that ended are reset (see
+        :func:`_reset_done`), and nothing is reset on the (usual) steps where none did.
         """
         params = self._params(params)
         axis = 0 if params_batched else None
@@ -254,14 +245,69 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
         obs, new_states, reward, terminated, truncated, info = jax.vmap(
             self._masked_step, in_axes=(0, 0, 0, axis)
         )(key_step, states, actions, params)
-        done = info["episode_done"]
-
-        def with_reset() -> tuple[Array, StateT]:
-            obs_r, states_r = jax.vmap(self._masked_reset, in_axes=(0, axis))(key_reset, params)
-            return _select(done, obs_r, obs), _select(done, states_r, new_states)
-
-        obs, new_states = jax.lax.cond(jnp.any(done), with_reset, lambda: (obs, new_states))
+        obs, new_states = _reset_done(
+            self._masked_reset,
+            info["episode_done"],
+            key_reset,
+            params,
+            params_batched,
+            obs,
+            new_states,
+        )
         return obs, new_states, reward, terminated, truncated, info
+
+
+def reset_group_size(num_envs: int) -> int:
+    """How many environments :func:`_reset_done` resets at a time: an eighth of the batch (at least 1).
+
+    Random-action episodes of some scenarios last ~25 steps, so a 1,024-env batch sees ~40 endings a
+    step: one group of 128 covers them; a batch of 64 long episodes sees at most a few (group of 8).
+    """
+    return max(1, -(-num_envs // 8))
+
+
+def _reset_done(
+    reset: Callable[[Array, Any], tuple[Array, Any]],
+    done: Array,
+    keys: Array,
+    params: Any,
+    params_batched: bool,
+    obs: Array,
+    states: Any,
+) -> tuple[Array, Any]:
+    """Replaces the ended environments of a batch by fresh resets, computing resets only for those.
+
+    Resetting the whole batch and selecting (what a ``vmap`` of :meth:`MultiAgentEnv.step` does)
+    costs a full-batch reset whenever any environment ended. Here the ended environments' indices are
+    taken in groups of :func:`reset_group_size`, each group is reset in one ``vmap`` and scattered
+    back; the loop runs zero times on steps where nothing ended. Environment ``i`` gets exactly
+    ``reset(keys[i], params[i])``, as before.
+    """
+    num_envs = done.shape[0]
+    group = reset_group_size(num_envs)
+    count = jnp.sum(done.astype(jnp.int32))
+    # Indices of ended envs first, in order; the padding ``num_envs`` is out of range: dropped below.
+    order = jnp.nonzero(done, size=num_envs + group, fill_value=num_envs)[0]
+    axis = 0 if params_batched else None
+
+    def body(carry: tuple[Array, Array, Any]) -> tuple[Array, Array, Any]:
+        start, obs, states = carry
+        idx = jax.lax.dynamic_slice(order, (start,), (group,))
+        safe = jnp.minimum(idx, num_envs - 1)
+        group_params = (
+            jax.tree_util.tree_map(lambda x: x[safe], params) if params_batched else params
+        )
+        obs_r, states_r = jax.vmap(reset, in_axes=(0, axis))(keys[safe], group_params)
+
+        def put(full: Array, part: Array) -> Array:
+            return full.at[idx].set(part, mode="drop")
+
+        return start + group, put(obs, obs_r), jax.tree_util.tree_map(put, states, states_r)
+
+    _, obs, states = jax.lax.while_loop(
+        lambda carry: carry[0] < count, body, (jnp.zeros((), jnp.int32), obs, states)
+    )
+    return obs, states
 
 
 class Wrapper(MultiAgentEnv):
