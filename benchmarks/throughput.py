@@ -172,6 +172,12 @@ def main() -> None:
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per configuration")
     parser.add_argument("--envs-scale", type=int, default=1, help="multiply every batch (GPU)")
     parser.add_argument("--skip", nargs="*", default=[], choices=["sim", "peers", "train"])
+    parser.add_argument(
+        "--baseline-src",
+        type=Path,
+        help="another checkout's src/ (e.g. before a speed-up): its sim rows too, as 'before'",
+    )
+    parser.add_argument("--presets", help="comma-separated training presets (default: all)")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "throughput.json")
     args = parser.parse_args()
     from stigmax.core.registry import list_envs
@@ -188,7 +194,16 @@ def main() -> None:
         log(bench.SUITE_HEADER)
         suite = bench.suite_for(list_envs(), bench.QUICK_SUITE if quick else bench.SUITE)
         kernel = args.kernel if args.kernel.is_dir() else None
-        rows += bench.run_suite(suite, repeats, args.timeout, kernel, args.rounds, scale, log=log)
+        rows += bench.run_suite(
+            suite,
+            repeats,
+            args.timeout,
+            kernel,
+            args.rounds,
+            scale,
+            log=log,
+            baseline_src=args.baseline_src,
+        )
     if "peers" not in args.skip:
         sizes = bench_peers.QUICK_SIZES if quick else bench_peers.SIZES
         root = args.peers_root.expanduser()
@@ -198,8 +213,14 @@ def main() -> None:
     mappo_theirs: dict[str, Any] = {"status": "skipped"}
     if "train" not in args.skip:
         chunks = 1 if quick else args.chunks
+        presets = args.presets.split(",") if args.presets else None
         train = bench_train.run(
-            chunks=chunks, timeout_s=args.timeout, quick=quick, envs_scale=scale, log=log
+            presets=presets,
+            chunks=chunks,
+            timeout_s=args.timeout,
+            quick=quick,
+            envs_scale=scale,
+            log=log,
         )
         shape = {**JAXMARL_SHAPE, **({"run.log_every": 2} if quick else {})}
         mappo_ours = bench_train.run_one(bench_train.PRESET, shape, chunks, False, args.timeout)
@@ -218,6 +239,7 @@ def main() -> None:
         "envs_scale": scale,
         "repeats": repeats,
         "rounds": args.rounds,
+        "baseline_src": str(args.baseline_src) if args.baseline_src else None,
         "sim_rows": [asdict(r) for r in rows],
         "headlines": headlines(rows, train, scale),
         "train": train,

@@ -154,6 +154,42 @@ def test_a_timed_out_configuration_is_a_row_not_a_hang(tmp_path: Path) -> None:
     assert "timeout: timed out after" in bench.format_suite_row(st)
 
 
+def test_a_baseline_checkout_is_measured_right_after_each_configuration(tmp_path: Path) -> None:
+    src = tmp_path / "src"
+    (src / "stigmax").mkdir(parents=True)
+    (src / "stigmax" / "__init__.py").write_text("")
+    calls: list[tuple[list[str], dict[str, str] | None]] = []
+
+    def runner(cmd: list[str], timeout_s: float, cwd: Path | None, env=None) -> ChildOutcome:
+        calls.append((cmd, env))
+        record = fake_record(cmd)
+        if env is not None:  # the old code: half as fast
+            record["agent_steps_per_s"] /= 2
+        return ChildOutcome("ok", [record], "", 0.1)
+
+    rows = bench.run_suite(SMALL[:2], baseline_src=src, runner=runner, log=lambda _: None)
+    assert [(r.system, r.scenario) for r in rows] == [
+        ("stigmax", "foraging-v0"),
+        (bench.BASELINE, "foraging-v0"),
+        ("stigmax", "flocking-v0"),
+        (bench.BASELINE, "flocking-v0"),
+    ]
+    base_cmd, base_env = calls[1]
+    assert base_cmd[2].endswith("bench.py") and base_cmd[3:6] == ["foraging-v0", "32", "64"]
+    assert base_env is not None and base_env["PYTHONPATH"] == str(src.resolve())
+    assert calls[0][1] is None  # the current code runs in this environment
+    before = [x for x in bench.headline_ratios(rows) if "before" in x["ratio"]]
+    assert [(x["ratio"], x["value"]) for x in before] == [
+        ("foraging-v0 / the same before", 2.0),
+        ("flocking-v0 / the same before", 2.0),
+    ]
+
+
+def test_a_baseline_without_a_stigmax_package_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"has no stigmax/__init__\.py"):
+        bench.baseline_env(tmp_path)
+
+
 def test_rounds_interleave_and_keep_medians() -> None:
     rates = iter([100.0, 300.0, 200.0, 50.0])
 

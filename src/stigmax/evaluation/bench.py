@@ -445,12 +445,16 @@ def run_child(
     return ChildOutcome(status, records, detail, time.perf_counter() - t0)
 
 
-def sim_command(cfg: SuiteConfig, repeats: int) -> list[str]:
-    """The subprocess that measures one stigmax configuration (this module's ``__main__``)."""
+def sim_command(cfg: SuiteConfig, repeats: int, as_script: bool = False) -> list[str]:
+    """The subprocess that measures one stigmax configuration (this module's ``__main__``).
+
+    ``as_script`` runs this file by path instead of as ``stigmax.evaluation.bench``, so that with
+    another checkout's ``src`` on ``PYTHONPATH`` (see :func:`baseline_env`) the same measuring code
+    times that checkout's scenarios.
+    """
     return [
         sys.executable,
-        "-m",
-        "stigmax.evaluation.bench",
+        *(("-u", __file__) if as_script else ("-m", "stigmax.evaluation.bench")),
         cfg.env_id,
         str(cfg.num_agents),
         str(cfg.num_envs),
@@ -486,9 +490,21 @@ def kernel_command(num_agents: int, num_envs: int, repeats: int) -> list[str]:
     ]
 
 
-def sim_row(cfg: SuiteConfig, outcome: ChildOutcome) -> Row:
+BASELINE = "before"  # the system name of rows measured on a baseline checkout
+
+
+def baseline_env(src: Path) -> dict[str, str]:
+    """The environment of a child that imports ``stigmax`` from the checkout source folder ``src``."""
+    if not (src / "stigmax" / "__init__.py").is_file():
+        raise ValueError(
+            f"baseline source {str(src)!r} has no stigmax/__init__.py; pass its src/ folder"
+        )
+    return {**os.environ, "PYTHONPATH": str(src.resolve())}
+
+
+def sim_row(cfg: SuiteConfig, outcome: ChildOutcome, system: str = "stigmax") -> Row:
     """A stigmax row from a :func:`sim_command` outcome."""
-    row = Row("stigmax", cfg.env_id, cfg.num_agents, cfg.num_envs, outcome.status)
+    row = Row(system, cfg.env_id, cfg.num_agents, cfg.num_envs, outcome.status)
     row.detail = outcome.detail or (json.dumps(cfg.overrides) if cfg.overrides else "")
     if outcome.status == "ok":
         r = outcome.records[-1]
@@ -573,16 +589,22 @@ def run_suite(
     kernel_sizes: tuple[tuple[int, int], ...] = KERNEL_SIZES,
     runner: Any = None,
     log: Any = print,
+    baseline_src: Path | None = None,
 ) -> list[Row]:
     """Runs every configuration (and the kernel right after foraging at its sizes) in subprocesses.
 
-    ``runner(cmd, timeout_s, cwd)`` defaults to :func:`run_child` (a test injects a fake). With
-    ``rounds`` > 1 the interleaved pass repeats and each row is the median over rounds.
+    ``runner(cmd, timeout_s, cwd, env)`` defaults to :func:`run_child` (a test injects a fake). With
+    ``rounds`` > 1 the interleaved pass repeats and each row is the median over rounds. With
+    ``baseline_src`` (another checkout's ``src/``, e.g. the commit before a speed-up) every stigmax
+    configuration is also measured on that code, right after, as system ``"before"``.
     """
     runner = runner or run_child
+    base_env = baseline_env(baseline_src) if baseline_src is not None else None
     jobs: list[tuple[str, SuiteConfig]] = []
     for cfg in (scaled(c, envs_scale) for c in suite):
         jobs.append(("stigmax", cfg))
+        if base_env is not None:
+            jobs.append((BASELINE, cfg))
         if cfg.env_id == "foraging-v0" and (cfg.num_agents, cfg.num_envs // envs_scale) in (
             kernel_sizes
         ):
@@ -599,6 +621,9 @@ def run_suite(
                     row = kernel_row(
                         cfg.num_agents, cfg.num_envs, runner(cmd, timeout_s, kernel_dir)
                     )
+            elif system == BASELINE:
+                cmd = sim_command(cfg, repeats, as_script=True)
+                row = sim_row(cfg, runner(cmd, timeout_s, None, base_env), BASELINE)
             else:
                 row = sim_row(cfg, runner(sim_command(cfg, repeats), timeout_s, None))
             key = (row.system, row.scenario, row.num_agents, row.num_envs)
@@ -647,6 +672,16 @@ def headline_ratios(rows: list[Row], envs_scale: int = 1) -> list[dict[str, Any]
             out.append(
                 {"ratio": label, "agents": agents, "envs": envs * envs_scale, "value": value}
             )
+    for r in rows:
+        if r.system == BASELINE:
+            value = ratio(
+                rows, ("stigmax", r.scenario), (BASELINE, r.scenario), r.num_agents, r.num_envs
+            )
+            if value is not None:
+                label = f"{r.scenario} / the same before"
+                out.append(
+                    {"ratio": label, "agents": r.num_agents, "envs": r.num_envs, "value": value}
+                )
     return out
 
 
