@@ -171,6 +171,7 @@ def test_a_baseline_checkout_is_measured_right_after_each_configuration(tmp_path
     assert [(r.system, r.scenario) for r in rows] == [
         ("stigmax", "foraging-v0"),
         (bench.BASELINE, "foraging-v0"),
+        (bench.KERNEL, "full"),  # "missing": no kernel directory given
         ("stigmax", "flocking-v0"),
         (bench.BASELINE, "flocking-v0"),
     ]
