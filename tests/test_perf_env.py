@@ -1,4 +1,4 @@
-"""``step_batch`` resets only the environments that ended, in groups: same result as resetting all."""
+"""``step_batch`` resets only the environments that ended: the same result as resetting all."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def test_reset_done_matches_resetting_every_env_and_selecting(
     batched: bool, ended: list[int]
 ) -> None:
     num_envs = 20
-    assert reset_group_size(num_envs) == 3  # so "more-than-a-group" loops four times
+    assert reset_group_size(num_envs) == 3  # "ends" resets a group, "more-than-a-group" all
     done = jnp.zeros((num_envs,), bool).at[jnp.array(ended, jnp.int32)].set(True)
     keys = jax.random.split(jax.random.key(0), num_envs)
     params = jnp.arange(num_envs, dtype=jnp.float32) if batched else jnp.float32(5.0)
