@@ -24,6 +24,7 @@ def _full_reset(done, keys, params, batched, obs, states):  # the old way: reset
     return sel(obs_r, obs), jax.tree_util.tree_map(sel, states_r, states)
 
 
+@pytest.mark.parametrize("num_envs", [20, 1])
 @pytest.mark.parametrize("batched", [False, True])
 @pytest.mark.parametrize(
     "ended",
@@ -31,10 +32,11 @@ def _full_reset(done, keys, params, batched, obs, states):  # the old way: reset
     ids=["none", "one", "ends", "all", "more-than-a-group"],
 )
 def test_reset_done_matches_resetting_every_env_and_selecting(
-    batched: bool, ended: list[int]
+    num_envs: int, batched: bool, ended: list[int]
 ) -> None:
-    num_envs = 20
-    assert reset_group_size(num_envs) == 3  # "ends" resets a group, "more-than-a-group" all
+    ended = [i for i in ended if i < num_envs]  # one env: the whole-batch path
+    if num_envs == 20:
+        assert reset_group_size(num_envs) == 3  # so "more-than-a-group" loops four times
     done = jnp.zeros((num_envs,), bool).at[jnp.array(ended, jnp.int32)].set(True)
     keys = jax.random.split(jax.random.key(0), num_envs)
     params = jnp.arange(num_envs, dtype=jnp.float32) if batched else jnp.float32(5.0)

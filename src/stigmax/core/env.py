@@ -258,7 +258,7 @@ class MultiAgentEnv(abc.ABC, Generic[StateT, ParamsT]):
 
 
 def reset_group_size(num_envs: int) -> int:
-    """At most how many ended environments :func:`_reset_done` resets alone: an eighth of the batch.
+    """How many environments :func:`_reset_done` resets at a time: an eighth of the batch (at least 1).
 
     Random-action episodes of some scenarios last ~25 steps, so a 1,024-env batch sees ~40 endings a
     step: one group of 128 covers them; a batch of 64 long episodes sees at most a few (group of 8).
@@ -278,30 +278,35 @@ def _reset_done(
     """Replaces the ended environments of a batch by fresh resets, computing resets only for those.
 
     Resetting the whole batch and selecting (what a ``vmap`` of :meth:`MultiAgentEnv.step` does)
-    costs a full-batch reset whenever any environment ended. Here, when at most
-    :func:`reset_group_size` ended, only those are reset (one ``vmap``) and scattered back; when
-    more ended, the whole batch is reset and selected as before; when none did, nothing runs.
-    Environment ``i`` gets ``reset(keys[i], params[i])`` either way. (A ``while_loop`` over groups
-    was tried: on XLA:CPU it made one 1,024-agent env 5x slower, so a three-way ``switch`` it is.)
+    costs a full-batch reset whenever any environment ended. Here the ended environments' indices
+    are taken in groups of :func:`reset_group_size`; each group is reset in one ``vmap`` and
+    scattered back, in a loop that runs zero times when nothing ended. Environment ``i`` gets
+    ``reset(keys[i], params[i])`` either way. A batch no larger than one group is reset whole under
+    a ``cond`` instead: on XLA:CPU the loop made one 1,024-agent environment 5x slower.
     """
     num_envs = done.shape[0]
     group = reset_group_size(num_envs)
     count = jnp.sum(done.astype(jnp.int32))
     axis = 0 if params_batched else None
 
-    def select(fresh: Any, old: Any) -> Any:
-        def pick(x: Array, y: Array) -> Array:
-            return jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)), x, y)
+    if group >= num_envs:
 
-        return jax.tree_util.tree_map(pick, fresh, old)
+        def reset_all() -> tuple[Array, Any]:
+            obs_r, states_r = jax.vmap(reset, in_axes=(0, axis))(keys, params)
 
-    def reset_all() -> tuple[Array, Any]:
-        obs_r, states_r = jax.vmap(reset, in_axes=(0, axis))(keys, params)
-        return select(obs_r, obs), select(states_r, states)
+            def pick(x: Array, y: Array) -> Array:
+                return jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)), x, y)
 
-    def reset_few() -> tuple[Array, Any]:
-        # Indices of the ended envs, padded with ``num_envs`` (out of range: dropped by the scatter).
-        idx = jnp.nonzero(done, size=group, fill_value=num_envs)[0]
+            return pick(obs_r, obs), jax.tree_util.tree_map(pick, states_r, states)
+
+        return jax.lax.cond(count > 0, reset_all, lambda: (obs, states))
+
+    # Indices of ended envs first, in order; the padding ``num_envs`` is out of range: dropped below.
+    order = jnp.nonzero(done, size=num_envs + group, fill_value=num_envs)[0]
+
+    def body(carry: tuple[Array, Array, Any]) -> tuple[Array, Array, Any]:
+        start, obs, states = carry
+        idx = jax.lax.dynamic_slice(order, (start,), (group,))
         safe = jnp.minimum(idx, num_envs - 1)
         group_params = (
             jax.tree_util.tree_map(lambda x: x[safe], params) if params_batched else params
@@ -311,15 +316,12 @@ def _reset_done(
         def put(full: Array, part: Array) -> Array:
             return full.at[idx].set(part, mode="drop")
 
-        return put(obs, obs_r), jax.tree_util.tree_map(put, states, states_r)
+        return start + group, put(obs, obs_r), jax.tree_util.tree_map(put, states, states_r)
 
-    def keep() -> tuple[Array, Any]:
-        return obs, states
-
-    if group >= num_envs:  # a small batch: one group would be the whole batch
-        return jax.lax.cond(count > 0, reset_all, keep)
-    branch = jnp.where(count == 0, 0, jnp.where(count <= group, 1, 2))
-    return jax.lax.switch(branch, [keep, reset_few, reset_all])
+    _, obs, states = jax.lax.while_loop(
+        lambda carry: carry[0] < count, body, (jnp.zeros((), jnp.int32), obs, states)
+    )
+    return obs, states
 
 
 class Wrapper(MultiAgentEnv):
