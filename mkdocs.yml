@@ -86,6 +86,7 @@ nav:
       - urban-v0: scenarios/urban.md
   - Training: training.md
   - Experiments: experiments.md
+  - Performance: performance.md
   - Export: export.md
   - Mission Control: mission.md
   - Robot:
