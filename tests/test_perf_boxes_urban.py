@@ -143,7 +143,7 @@ def test_delay_line_equals_core() -> None:
             assert np.array_equal(np.asarray(a), np.asarray(b))
         for lat in (0.0, 0.4, 1.0, 1.7, 2.0):
             want = comms.delay_read_fractional(core_line, lat, k3)
-            got = urban_radio.delay_read_fractional(local_line, lat, k3)
+            got = comms.delay_read_fractional(local_line, lat, k3, read=urban_radio.delay_read)
             for a, b in zip(want, got, strict=True):
                 assert np.array_equal(np.asarray(a), np.asarray(b))
 

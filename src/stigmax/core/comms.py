@@ -18,7 +18,7 @@ inbox is a row and ``received @ payload`` sums what it heard.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -194,7 +194,10 @@ def delay_read(line: DelayLine, latency: Array | int) -> tuple[Array, Array]:
 
 
 def delay_read_fractional(
-    line: DelayLine, latency: Array | float, key: Array
+    line: DelayLine,
+    latency: Array | float,
+    key: Array,
+    read: Callable[[DelayLine, Array], tuple[Array, Array]] | None = None,
 ) -> tuple[Array, Array]:
     """What arrives now under a latency of ``latency`` steps that need not be an integer.
 
@@ -207,15 +210,18 @@ def delay_read_fractional(
         line: the delay line.
         latency: traced float, clipped to ``[0, max_latency]``.
         key: PRNG key for the per-sender rounding.
+        read: how an integer latency is read (default :func:`delay_read`; a scenario may pass an
+            equivalent that suits its sizes better).
 
     Returns:
         ``(payload (N, ...), received (N, N))`` as :func:`delay_read`, sender by sender.
     """
+    read = read or delay_read
     lat = jnp.clip(jnp.asarray(latency, jnp.float32), 0.0, float(line.max_latency))
     lo = jnp.floor(lat).astype(jnp.int32)
     hi = jnp.minimum(lo + 1, line.max_latency)
-    pay_lo, rec_lo = delay_read(line, lo)
-    pay_hi, rec_hi = delay_read(line, hi)
+    pay_lo, rec_lo = read(line, lo)
+    pay_hi, rec_hi = read(line, hi)
     n = line.received.shape[1]
     late = jax.random.uniform(key, (n,)) < (lat - lo)  # (N,) per sender
     extra = (1,) * (pay_lo.ndim - 1)

@@ -59,23 +59,6 @@ def delay_read(line: comms.DelayLine, latency: Array) -> tuple[Array, Array]:
     return payload, received & (latency < line.pushes)
 
 
-def delay_read_fractional(
-    line: comms.DelayLine, latency: Array | float, key: Array
-) -> tuple[Array, Array]:
-    """:func:`stigmax.core.comms.delay_read_fractional` on :func:`delay_read` (same draws)."""
-    lat = jnp.clip(jnp.asarray(latency, jnp.float32), 0.0, float(line.max_latency))
-    lo = jnp.floor(lat).astype(jnp.int32)
-    hi = jnp.minimum(lo + 1, line.max_latency)
-    pay_lo, rec_lo = delay_read(line, lo)
-    pay_hi, rec_hi = delay_read(line, hi)
-    n = line.received.shape[1]
-    late = jax.random.uniform(key, (n,)) < (lat - lo)  # (N,) per sender
-    extra = (1,) * (pay_lo.ndim - 1)
-    payload = jnp.where(late.reshape((n, *extra)), pay_hi, pay_lo)
-    received = jnp.where(late[None, :], rec_hi, rec_lo)
-    return payload, received
-
-
 def exchange(
     k_loss: Array, k_lat: Array, block: Block, state: UrbanState, params: UrbanParams
 ) -> tuple[UrbanState, Array, Array]:
@@ -88,7 +71,9 @@ def exchange(
     adj = comms.comm_graph(state.pos, talk, params.comm_range, obstacles=obstacles(block))
     sent = comms.drop_messages(k_loss, adj, params.packet_loss)
     line = delay_push(state.line, message(block, state), sent)
-    inbox, received = delay_read_fractional(line, params.latency_ms / 1000.0 / params.dt, k_lat)
+    inbox, received = comms.delay_read_fractional(
+        line, params.latency_ms / 1000.0 / params.dt, k_lat, read=delay_read
+    )
     received = received & alive[:, None] & alive[None, :]
     rate = params.link_quality_rate
     link_q = jnp.where(adj, (1 - rate) * state.link_q + rate * received, 0.0)
