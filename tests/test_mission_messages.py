@@ -125,7 +125,11 @@ def test_control_round_trip_and_refusals() -> None:
     assert e.value.code == "unknown_type"
     with pytest.raises(MessageError) as e:
         decode_control_message(b'{"type":"control","action":"stop","token":""}', LIMITS)
-    assert (e.value.code, e.value.field) == ("bad_value", "token")
+    assert (e.value.code, e.value.field) == ("unauthenticated", "token")
+    for no_token in (b'{"type":"control","action":"stop"}', b'{"type":"control","token":null}'):
+        with pytest.raises(MessageError) as e:  # before any other field is looked at
+            decode_control_message(no_token, LIMITS)
+        assert (e.value.code, e.value.field) == ("unauthenticated", "token")
 
 
 def test_accepted_edges_and_normalisation() -> None:

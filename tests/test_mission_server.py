@@ -361,9 +361,7 @@ def test_bad_input_is_answered_and_the_others_keep_working(tmp_path: Path) -> No
             await refused([tele], ["unauthenticated"])
             await refused([{**hello, "token": "wrong"}], ["unauthenticated"])
             await refused([{**hello, "robot_id": "nobody"}], ["unauthenticated"])
-            await refused(
-                [{**hello, "protocol": 2}, tele], ["unsupported_protocol", "unauthenticated"]
-            )
+            await refused([{**hello, "protocol": 2}], ["unsupported_protocol"])  # then closed
             await refused(["{", "{", "{"], ["bad_json"] * 3 + ["unauthenticated"])
             with pytest.raises(InvalidStatus):
                 await websockets.connect(f"ws://127.0.0.1:{mc.port}/nowhere")
@@ -766,8 +764,8 @@ def test_dashboard_page_stream_and_controls(tmp_path: Path) -> None:
             control = {"type": "control", "action": "stop"}
             await dash.send(json.dumps({**control, "token": "guess"}))
             assert (await reply())["code"] == "unauthenticated"
-            await dash.send(json.dumps(control))
-            assert (await reply())["code"] == "missing_field"
+            await dash.send(json.dumps(control))  # no token: the operator's authority is missing
+            assert (await reply())["code"] == "unauthenticated"
             assert mc.running
 
             await dash.send(json.dumps({**control, "token": OPERATOR}))

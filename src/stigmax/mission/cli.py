@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any, Final
 
+from stigmax.mission import aio
 from stigmax.mission.config import MissionConfig, is_loopback, load_tokens
 
 __all__ = ["OPERATOR_TOKEN_ENV", "build_parser", "config_from_args", "main_mission_control"]
@@ -39,6 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--operator-token",
         help=f"secret for the dashboard buttons (default: ${OPERATOR_TOKEN_ENV})",
     )
+    p.add_argument(
+        "--tls-cert",
+        metavar="FILE",
+        help="PEM certificate (chain): serve wss:// and https:// (needs --tls-key)",
+    )
+    p.add_argument("--tls-key", metavar="FILE", help="PEM private key of --tls-cert")
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     return p
 
@@ -55,6 +62,9 @@ def config_from_args(args: argparse.Namespace) -> MissionConfig:
         overrides["data_dir"] = Path(args.data_dir)
     if args.tokens is not None:
         overrides["robot_tokens"] = {**cfg.robot_tokens, **load_tokens(args.tokens)}
+    for name in ("tls_cert", "tls_key"):
+        if getattr(args, name) is not None:
+            overrides[name] = Path(getattr(args, name))
     token = args.operator_token or os.environ.get(OPERATOR_TOKEN_ENV)
     if token:
         overrides["operator_token"] = token
@@ -70,10 +80,10 @@ async def _serve(cfg: MissionConfig) -> None:
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, done.set)
     async with MissionControl(cfg) as mc:
-        if not is_loopback(cfg.host):
+        if not is_loopback(cfg.host) and not cfg.tls:
             print(
-                f"warning: listening on {cfg.host}; tokens travel in clear over ws://, "
-                "use a TLS proxy or a VPN",
+                f"warning: listening on {cfg.host} without TLS; tokens travel in clear over "
+                "ws://: give --tls-cert and --tls-key (or use a VPN)",
                 file=sys.stderr,
             )
         if not cfg.robot_tokens:
@@ -89,6 +99,7 @@ def main_mission_control(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING))
     try:
         cfg = config_from_args(args)
+        cfg.tls_context()  # a bad certificate or key fails here, before JAX is imported
     except ValueError as err:
         print(f"stigmax mission-control: error: {err}", file=sys.stderr)
         return 2
@@ -96,7 +107,7 @@ def main_mission_control(argv: list[str] | None = None) -> int:
 
     enable_compilation_cache()
     try:
-        asyncio.run(_serve(cfg))
+        aio.run(_serve(cfg))  # on uvloop: see stigmax.mission.aio
     except ValueError as err:  # e.g. a data_dir written with another geometry
         print(f"stigmax mission-control: error: {err}", file=sys.stderr)
         return 2

@@ -11,6 +11,8 @@ import asyncio
 import contextlib
 import logging
 import math
+import os
+import ssl
 import time
 from collections import deque
 from collections.abc import Mapping
@@ -23,6 +25,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from stigmax.mission.messages import (
     PROTOCOL_VERSION,
+    REPLACED_CLOSE_CODE,
     Ack,
     Bye,
     Deposit,
@@ -37,17 +40,15 @@ from stigmax.mission.messages import (
     encode,
 )
 
-__all__ = ["REPLACED_CLOSE_CODE", "AuthenticationError", "RobotClient"]
+__all__ = [
+    "REPLACED_CLOSE_CODE",
+    "AuthenticationError",
+    "RobotClient",
+    "TLSVerificationError",
+    "client_tls_context",
+]
 
 log = logging.getLogger(__name__)
-
-REPLACED_CLOSE_CODE = 4001
-"""WebSocket close code the server uses when a newer connection took over this robot id.
-
-A client closed with it does not reconnect: the other connection is alive (another process with
-the same id, or this robot's own newer link), and reconnecting would make the two evict each
-other forever.
-"""
 
 
 class AuthenticationError(ConnectionError):
@@ -59,11 +60,47 @@ class AuthenticationError(ConnectionError):
         self.message = message
 
 
+class TLSVerificationError(ConnectionError):
+    """The server's certificate failed verification (another CA, another host name, expired):
+    the robot refuses to talk to it, and does not retry (a retry would meet the same server)."""
+
+
+def client_tls_context(url: str, ca_file: str | os.PathLike[str] | None) -> ssl.SSLContext | None:
+    """The TLS context for ``url``: None for ``ws://``; for ``wss://``, one that verifies the
+    server's certificate and host name against ``ca_file`` (the system's CAs when None).
+
+    Raises:
+        ValueError: a CA file with a ``ws://`` URL, or a CA file that is missing or unreadable.
+    """
+    scheme = url.split(":", 1)[0].lower()
+    if scheme != "wss":
+        if ca_file is not None:
+            raise ValueError(
+                f"a TLS CA file ({ca_file}) was given but the server URL {url!r} is not wss://; "
+                "use wss://HOST:PORT/robot with a server started with --tls-cert/--tls-key"
+            )
+        return None
+    ctx = ssl.create_default_context(ssl.Purpose.SERVER_AUTH)
+    if ca_file is None:
+        return ctx
+    try:
+        ctx.load_verify_locations(cafile=os.fspath(ca_file))
+    except FileNotFoundError:
+        raise ValueError(f"TLS CA file {os.fspath(ca_file)!r} does not exist") from None
+    except (OSError, ssl.SSLError) as e:
+        raise ValueError(
+            f"TLS CA file {os.fspath(ca_file)!r} is not a readable PEM certificate: {e}"
+        ) from None
+    return ctx
+
+
 class RobotClient:
     """One robot's link to Mission Control.
 
-    ``url`` is the robot endpoint (:attr:`MissionControl.url`, ``ws://host:port/robot``).
-    Use ``async with RobotClient(...) as robot:`` or :meth:`connect` / :meth:`close`.
+    ``url`` is the robot endpoint (:attr:`MissionControl.url`, ``ws://host:port/robot``, or
+    ``wss://`` for a server with TLS, whose certificate is verified against ``tls_ca``, a PEM CA
+    file, or the system's CAs when None). Use ``async with RobotClient(...) as robot:`` or
+    :meth:`connect` / :meth:`close`.
     """
 
     def __init__(
@@ -78,8 +115,11 @@ class RobotClient:
         max_backoff_s: float = 2.0,
         open_timeout_s: float = 5.0,
         max_errors_kept: int = 256,
+        tls_ca: str | os.PathLike[str] | None = None,
     ) -> None:
         self.url = url
+        self._tls = client_tls_context(url, tls_ca)
+        self._tls_ca = None if tls_ca is None else os.fspath(tls_ca)
         self.robot_id = robot_id
         self._token = token
         self.reconnect = reconnect
@@ -148,7 +188,8 @@ class RobotClient:
 
         Raises :class:`AuthenticationError` when the hello is refused and ``OSError`` /
         ``websockets`` errors when the server cannot be reached (no retry for the first
-        connection, so a wrong URL fails fast).
+        connection, so a wrong URL fails fast), :class:`TLSVerificationError` when its
+        certificate does not verify.
         """
         if self._task is not None:
             raise RuntimeError("RobotClient.connect() was already called")
@@ -176,7 +217,17 @@ class RobotClient:
 
     async def _open(self) -> Welcome:
         """One connection attempt: connect, hello, welcome, resend un-acked deposits."""
-        ws = await websockets.connect(self.url, open_timeout=self.open_timeout_s, max_size=2**22)
+        try:
+            ws = await websockets.connect(
+                self.url, open_timeout=self.open_timeout_s, max_size=2**22, ssl=self._tls
+            )
+        except ssl.SSLCertVerificationError as e:
+            against = self._tls_ca or "the system's CA certificates"
+            raise TLSVerificationError(
+                f"robot {self.robot_id}: refusing {self.url}: its TLS certificate does not verify "
+                f"against {against} ({e.verify_message or e.reason}); check --tls-ca and that "
+                "the URL's host name is one the server's certificate names"
+            ) from None
         try:
             hello = Hello(robot_id=self.robot_id, token=self._token, protocol=PROTOCOL_VERSION)
             await ws.send(encode(hello), text=True)
@@ -233,7 +284,7 @@ class RobotClient:
             try:
                 await self._open()
                 return True
-            except AuthenticationError as e:
+            except (AuthenticationError, TLSVerificationError) as e:
                 self.failure = e
                 log.warning("robot %s: reconnect refused: %s", self.robot_id, e)
                 return False

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import re
+import ssl
 from collections.abc import Mapping
 from pathlib import Path
 from types import MappingProxyType
@@ -184,6 +185,11 @@ class MissionConfig:
     """SO_SNDBUF of each accepted socket in bytes (None: the OS default, autotuned up to
     ``net.ipv4.tcp_wmem``); a small value bounds the kernel memory a client that stops reading
     can pin, at some cost in throughput over long links."""
+    tls_cert: Path | None = None
+    """PEM certificate (chain) of the server; with ``tls_key`` the one port serves ``wss://`` and
+    ``https://`` instead of ``ws://`` and ``http://`` ("Security model" in docs/mission.md)."""
+    tls_key: Path | None = None
+    """PEM private key of ``tls_cert`` (not encrypted: the server starts unattended)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host:
@@ -223,6 +229,56 @@ class MissionConfig:
         _check_float("close_timeout_s", self.close_timeout_s, 0.0, lo_open=True)
         if self.socket_send_buffer is not None:
             _check_int("socket_send_buffer", self.socket_send_buffer, 4096, 1 << 26)
+        for name in ("tls_cert", "tls_key"):
+            value = getattr(self, name)
+            if value is not None:
+                if not isinstance(value, str | os.PathLike) or not os.fspath(value):
+                    raise _bad(name, value, "None or the path of a PEM file")
+                object.__setattr__(self, name, Path(value))
+        if (self.tls_cert is None) != (self.tls_key is None):
+            given, missing = (
+                ("tls_cert", "tls_key") if self.tls_key is None else ("tls_key", "tls_cert")
+            )
+            raise ValueError(
+                f"MissionConfig.{given} is set but {missing} is not; allowed: both (TLS: the "
+                "certificate and its private key) or neither (plain ws://)"
+            )
+
+    @property
+    def tls(self) -> bool:
+        """Whether the server speaks TLS (``wss://``, ``https://``)."""
+        return self.tls_cert is not None
+
+    def tls_context(self) -> ssl.SSLContext | None:
+        """The server's TLS context from ``tls_cert`` and ``tls_key`` (None without TLS).
+
+        Raises:
+            ValueError: naming the field and the file: missing, unreadable, not PEM, or a key
+                that does not belong to the certificate.
+        """
+        if self.tls_cert is None or self.tls_key is None:
+            return None
+        for name, path in (("tls_cert", self.tls_cert), ("tls_key", self.tls_key)):
+            try:
+                path.read_bytes()
+            except FileNotFoundError:
+                raise ValueError(f"MissionConfig.{name}: {path} does not exist") from None
+            except OSError as e:
+                raise ValueError(f"MissionConfig.{name}: cannot read {path} ({e})") from None
+        ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        try:
+            # An encrypted key gets an empty password (an error) instead of a prompt on stdin.
+            ctx.load_cert_chain(self.tls_cert, self.tls_key, password=lambda: b"")
+        except ssl.SSLError as e:
+            why = (
+                "the key does not belong to the certificate"
+                if "KEY_VALUES_MISMATCH" in str(e)
+                else "expected a PEM certificate (chain) and its unencrypted PEM private key"
+            )
+            raise ValueError(
+                f"MissionConfig.tls_cert={self.tls_cert}, tls_key={self.tls_key}: {why} ({e})"
+            ) from None
+        return ctx
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> MissionConfig:
@@ -272,6 +328,8 @@ class MissionConfig:
             f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip
         }
         out["data_dir"] = str(self.data_dir)
+        out["tls_cert"] = None if self.tls_cert is None else str(self.tls_cert)
+        out["tls_key"] = None if self.tls_key is None else str(self.tls_key)
         out["robots"] = sorted(self.robot_tokens)
         out["operator_token_set"] = self.operator_token is not None
         return out

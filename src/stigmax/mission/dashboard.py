@@ -188,6 +188,8 @@ class DashboardEndpoint:
                     msg = decode_control_message(frame, self.limits)
                 except MessageError as e:
                     peer.fail(e.code, e.message, e.field)
+                    if e.code == "unauthenticated":  # a control without a token
+                        await self._events("control_refused", detail={"action": None}, noisy=True)
                     continue
                 await self._on_control(peer, msg)
         finally:

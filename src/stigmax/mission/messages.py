@@ -17,9 +17,12 @@ from typing import Any, Final, Literal, get_args, get_origin
 import msgspec
 
 __all__ = [
+    "CLOSE_CODES",
     "ERROR_CODES",
     "MAX_SEQ",
     "PROTOCOL_VERSION",
+    "REPLACED_CLOSE_CODE",
+    "UNSUPPORTED_PROTOCOL_CLOSE_CODE",
     "Ack",
     "Bye",
     "Control",
@@ -61,10 +64,33 @@ ERROR_CODES: Final[dict[str, str]] = {
     "too_long": "a string longer than its limit",
     "bad_value": "a string that is empty or has characters that are not allowed",
     "unsupported_protocol": "Hello.protocol is not PROTOCOL_VERSION",
-    "unauthenticated": "unknown robot id or wrong token, or a message before a successful hello",
+    "unauthenticated": (
+        "unknown robot id or wrong token, a message before a successful hello, or a control "
+        "without the right operator token"
+    ),
     "rate_limited": "the robot sends faster than its token bucket allows; the message is dropped",
 }
 """The fixed set of error codes, with what each means. Robots may switch on these strings."""
+
+REPLACED_CLOSE_CODE: Final = 4001
+"""Close code of a robot connection that a newer authenticated connection of the same robot id
+took over; a client closed with it must not reconnect (the two would evict each other forever)."""
+
+UNSUPPORTED_PROTOCOL_CLOSE_CODE: Final = 4002
+"""Close code after an ``unsupported_protocol`` hello: this server speaks another version, so no
+later frame of the connection can succeed; a client should not retry with the same version."""
+
+CLOSE_CODES: Final[dict[int, str]] = {
+    1000: "normal closure: the robot said bye, or the client closed",
+    1001: "going away: the server is stopping (robots reconnect)",
+    1008: "policy violation: unauthenticated (no valid hello), or a path with no endpoint",
+    1009: "message too big: a frame beyond the transport cap, closed before it is read",
+    1011: "internal error: an exception in this connection's handler (logged)",
+    REPLACED_CLOSE_CODE: "replaced: a newer connection of the same robot id took over",
+    UNSUPPORTED_PROTOCOL_CLOSE_CODE: "unsupported protocol: the hello's protocol is not this server's",
+}
+"""Every WebSocket close code Mission Control sends (the server's side of the connection), with
+what it means; 1000, 1001 and 1009 are sent by ``websockets`` itself."""
 
 _ROBOT_ID = re.compile(r"[A-Za-z0-9_.:-]+")
 _REPR_MAX = 40
@@ -328,6 +354,17 @@ def _type_name(tp: Any) -> str:
 
 def _parse(data: bytes | bytearray | memoryview | str, limits: Limits) -> Any:
     """Size check first (a huge frame must cost nothing), then UTF-8 JSON to Python objects."""
+    raw = _sized_bytes(data, limits)
+    try:
+        return _raw_decoder.decode(raw)
+    except msgspec.DecodeError as e:
+        raise MessageError("bad_json", f"message is not valid JSON: {e}") from None
+    except RecursionError:
+        raise MessageError("bad_json", "message is nested too deeply") from None
+
+
+def _sized_bytes(data: bytes | bytearray | memoryview | str, limits: Limits) -> bytes:
+    """The frame as UTF-8 bytes, refused ``too_large`` before anything else is done with it."""
     if isinstance(data, str):
         if len(data) > limits.max_bytes:  # each character is at least one UTF-8 byte
             raise MessageError("too_large", _too_large(len(data), limits, "at least "))
@@ -341,12 +378,7 @@ def _parse(data: bytes | bytearray | memoryview | str, limits: Limits) -> Any:
         raise TypeError(f"expected bytes or str, got {type(data).__name__}")
     if len(raw) > limits.max_bytes:
         raise MessageError("too_large", _too_large(len(raw), limits, ""))
-    try:
-        return _raw_decoder.decode(raw)
-    except msgspec.DecodeError as e:
-        raise MessageError("bad_json", f"message is not valid JSON: {e}") from None
-    except RecursionError:
-        raise MessageError("bad_json", "message is nested too deeply") from None
+    return raw
 
 
 def _too_large(n: int, limits: Limits, qualifier: str) -> str:
@@ -514,13 +546,45 @@ def decode_robot_message(
     Order of checks: size (before parsing), JSON, object, ``type``, unknown keys, missing keys,
     JSON types, finiteness, then mission ranges. Only MessageError escapes for bytes/str input.
     """
-    msg = _check_semantics(_structure(_parse(data, limits), _ROBOT_TABLE), limits)
-    return msg  # type: ignore[return-value]
+    raw = _sized_bytes(data, limits)
+    msg = _typed_robot_message(raw)
+    if msg is None:  # something is wrong with it: the slow path finds what, with its code
+        msg = _structure(_parse(raw, limits), _ROBOT_TABLE)
+    return _check_semantics(msg, limits)  # type: ignore[return-value]
+
+
+_robot_decoder = msgspec.json.Decoder(RobotMessage)
+
+
+def _typed_robot_message(raw: bytes) -> _Message | None:
+    """The fast path for a well-formed frame: msgspec's typed, strict decoding straight into the
+    struct (what :func:`_structure` builds, at a fraction of the cost), or None when it fails or
+    a float is not finite, so the slow path can name the fault."""
+    try:
+        msg = _robot_decoder.decode(raw)
+    except (msgspec.MsgspecError, RecursionError):
+        return None
+    for name in msg.__struct_fields__:
+        value = getattr(msg, name)
+        if type(value) is float and not math.isfinite(value):
+            return None
+    return msg
 
 
 def decode_control_message(data: bytes | bytearray | memoryview | str, limits: Limits) -> Control:
-    """Parses and validates one operator frame (dashboard control), like robot messages."""
-    msg = _check_semantics(_structure(_parse(data, limits), _OPERATOR_TABLE), limits)
+    """Parses and validates one operator frame (dashboard control), like robot messages.
+
+    A control without a token (absent, null or empty) is refused ``unauthenticated`` before any
+    other check of its fields: what is missing is the operator's authority, not a field value.
+    """
+    obj = _parse(data, limits)
+    if isinstance(obj, dict) and obj.get("type") == "control" and obj.get("token") in (None, ""):
+        raise MessageError(
+            "unauthenticated",
+            "control.token is missing or empty; every control needs the operator token",
+            "token",
+        )
+    msg = _check_semantics(_structure(obj, _OPERATOR_TABLE), limits)
     return msg  # type: ignore[return-value]
 
 

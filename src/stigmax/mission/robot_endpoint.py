@@ -19,12 +19,13 @@ from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
 from websockets.typing import Data
 
-from stigmax.mission.client import REPLACED_CLOSE_CODE
 from stigmax.mission.config import MissionConfig, tokens_equal
 from stigmax.mission.connection import RobotRegistry, RobotSession, error_frame
-from stigmax.mission.field import MissionField, neighbour_summary
+from stigmax.mission.field import MissionField, neighbour_summaries, neighbour_summary
 from stigmax.mission.journal import EventLog, Journal
 from stigmax.mission.messages import (
+    REPLACED_CLOSE_CODE,
+    UNSUPPORTED_PROTOCOL_CLOSE_CODE,
     Bye,
     Deposit,
     Hello,
@@ -137,6 +138,13 @@ class RobotEndpoint:
             except MessageError as e:
                 self._stats[f"error.{e.code}"] += 1
                 await ws.send(encode(e.to_error()), text=True)
+                if e.code == "unsupported_protocol":  # no later frame could succeed: close
+                    self._stats["auth_failures"] += 1
+                    await ws.close(UNSUPPORTED_PROTOCOL_CLOSE_CODE, "unsupported protocol")
+                    await self._events(
+                        "auth_failed", detail={"reason": "unsupported protocol"}, noisy=True
+                    )
+                    return None
                 continue
             if not isinstance(msg, Hello):
                 kind = msg.__struct_config__.tag
@@ -308,7 +316,8 @@ class RobotEndpoint:
             return
         dist = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
         np.fill_diagonal(dist, np.inf)  # a robot is not its own neighbour
-        radius = self.config.neighbour_radius
-        for (s, pose), row in zip(located, dist, strict=True):
-            s.offer(encode(self._field.patch(pose.x, pose.y, *neighbour_summary(row, radius))))
+        counts, nearest = neighbour_summaries(dist, self.config.neighbour_radius)
+        patches = self._field.patches(xy, counts, nearest)  # one gather for all of them
+        for (s, _), patch in zip(located, patches, strict=True):
+            s.offer(encode(patch))
             s.want_patch = False

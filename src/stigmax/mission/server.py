@@ -141,18 +141,19 @@ class MissionControl:
 
     @property
     def url(self) -> str:
-        """WebSocket URL of the robot endpoint."""
-        return f"ws://{self._url_host}:{self.port}{ROBOT_PATH}"
+        """WebSocket URL of the robot endpoint (``wss://`` with TLS)."""
+        return f"{'wss' if self.config.tls else 'ws'}://{self._url_host}:{self.port}{ROBOT_PATH}"
 
     @property
     def dashboard_url(self) -> str:
-        """HTTP URL of the dashboard page."""
-        return f"http://{self._url_host}:{self.port}/"
+        """HTTP URL of the dashboard page (``https://`` with TLS)."""
+        return f"{'https' if self.config.tls else 'http'}://{self._url_host}:{self.port}/"
 
     @property
     def dashboard_ws_url(self) -> str:
-        """WebSocket URL of the dashboard stream."""
-        return f"ws://{self._url_host}:{self.port}{DASHBOARD_WS_PATH}"
+        """WebSocket URL of the dashboard stream (``wss://`` with TLS)."""
+        scheme = "wss" if self.config.tls else "ws"
+        return f"{scheme}://{self._url_host}:{self.port}{DASHBOARD_WS_PATH}"
 
     @property
     def tick(self) -> int:
@@ -230,6 +231,7 @@ class MissionControl:
         self._store = MissionStore(cfg.data_dir / "mission.sqlite", clock=self._clock)
         try:
             self._check_geometry()
+            tls = cfg.tls_context()  # before the recovery: a bad certificate fails at once
             replayed = await asyncio.to_thread(self._recover)
             self._server = await serve(
                 self._handle,
@@ -240,6 +242,7 @@ class MissionControl:
                 max_queue=16,
                 write_limit=2**15,
                 close_timeout=cfg.close_timeout_s,
+                ssl=tls,
             )
         except BaseException:
             self._store.close()

@@ -2,7 +2,8 @@
 
 A real robot drives its ESP32 over ``--serial``; ``--simulated N`` runs N full robot stacks
 against simulated ESP32s and a shared food world; ``--print-mission-config`` prints the matching
-Mission Control settings. Usage examples are in ``docs/robot.md``.
+Mission Control settings. Usage examples are in ``docs/robot.md``. :func:`main_robot_install` is
+the ``stigmax`` command of the robot install (``stigmax-robot``), which has only this subcommand.
 """
 
 from __future__ import annotations
@@ -21,7 +22,13 @@ from typing import Any
 
 from stigmax.robot.runtime import OnnxPolicy, RobotPolicy, RulesPolicy, SimParams
 
-__all__ = ["build_parser", "load_policy_factory", "main_robot", "robot_params"]
+__all__ = [
+    "build_parser",
+    "load_policy_factory",
+    "main_robot",
+    "main_robot_install",
+    "robot_params",
+]
 
 TOKEN_ENV = "STIGMAX_ROBOT_TOKEN"
 
@@ -33,7 +40,15 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run a foraging policy on a real robot or on simulated robots.",
     )
     p.add_argument("--policy", required=True, help="'rules' or an ONNX file (stigmax export)")
-    p.add_argument("--server", help="Mission Control robot URL, ws://HOST:PORT/robot")
+    p.add_argument(
+        "--server", help="Mission Control robot URL, ws://HOST:PORT/robot or wss://HOST:PORT/robot"
+    )
+    p.add_argument(
+        "--tls-ca",
+        metavar="FILE",
+        help="PEM CA certificate a wss:// server's certificate must verify against "
+        "(default: the system's CAs)",
+    )
     p.add_argument(
         "--arena-size",
         type=float,
@@ -46,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--print-mission-config",
         action="store_true",
         help="print the matching Mission Control settings (JSON) and exit",
+    )
+    p.add_argument(
+        "--print-layout",
+        action="store_true",
+        help="print foraging-v0's layout (--seed, --arena-size) as a --layout file and exit",
     )
     real = p.add_argument_group("a real robot")
     real.add_argument("--serial", metavar="PORT", help="the ESP32's serial port")
@@ -61,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--simulated", type=int, metavar="N", help="run N simulated robots")
     sim.add_argument("--tokens", metavar="FILE", help="YAML/JSON robot_id -> token (first N)")
     sim.add_argument("--until-delivered", type=int, help="stop once this many items are home")
+    sim.add_argument(
+        "--layout",
+        metavar="FILE",
+        help="arena of the simulated robots (JSON/YAML, see --print-layout; default: "
+        "foraging-v0's layout, which needs the full install)",
+    )
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     return p
 
@@ -124,8 +150,24 @@ def _food_sensor(spec: str | None) -> Callable[[], Any] | None:
     return fn
 
 
+def _foraging_layout(seed: int, params: SimParams) -> Any:
+    """foraging-v0's layout after a reset with ``seed``, scaled to the robots' arena (JAX)."""
+    from stigmax.robot.world import Layout
+
+    try:
+        from stigmax.core.registry import make
+    except ModuleNotFoundError as e:  # the robot install has no simulator
+        raise ValueError(
+            "simulated robots default to foraging-v0's layout, which needs the simulator (the "
+            f"full install, `pip install stigmax`: {e.name} is missing); with the robot install "
+            "give --layout FILE (write one with `stigmax robot --print-layout` on any machine "
+            "with the full install, or by hand: docs/robot.md)"
+        ) from None
+    scale = params.arena_size / SimParams().arena_size
+    return Layout.from_env(make("foraging-v0"), seed=seed, scale=scale)
+
+
 def _run_simulated(args: argparse.Namespace, factory: Any, params: SimParams) -> int:
-    from stigmax import make
     from stigmax.robot.swarm import run_simulated_swarm
     from stigmax.robot.world import Layout
 
@@ -143,9 +185,15 @@ def _run_simulated(args: argparse.Namespace, factory: Any, params: SimParams) ->
     if len(tokens) < n:
         raise ValueError(f"--tokens {args.tokens} holds {len(tokens)} robots, --simulated {n}")
     chosen = dict(list(tokens.items())[:n])
-    layout = Layout.from_env(
-        make("foraging-v0"), seed=args.seed, scale=params.arena_size / SimParams().arena_size
-    )
+    if args.layout:
+        layout = Layout.load(args.layout)
+        if not math.isclose(layout.arena_size, params.arena_size, rel_tol=1e-6):
+            raise ValueError(
+                f"--layout {args.layout}: arena_size {layout.arena_size} m, the robots' arena "
+                f"is {params.arena_size} m (--arena-size)"
+            )
+    else:
+        layout = _foraging_layout(args.seed, params)
 
     def progress(world: Any, seconds: float) -> None:
         print(f"{seconds:6.1f} s  delivered {world.delivered:3d}  picked up {world.pickups:3d}")
@@ -160,6 +208,7 @@ def _run_simulated(args: argparse.Namespace, factory: Any, params: SimParams) ->
         until_delivered=args.until_delivered,
         seed=args.seed,
         progress=progress,
+        tls_ca=args.tls_ca,
     )
     print(result.summary())
     for err in result.errors:
@@ -177,7 +226,7 @@ def _run_real(args: argparse.Namespace, factory: Any, params: SimParams) -> int:
     if args.server:
         from stigmax.robot.mission_link import MissionLink
 
-        mission = MissionLink(args.server, args.robot_id, _robot_token(args))
+        mission = MissionLink(args.server, args.robot_id, _robot_token(args), tls_ca=args.tls_ca)
         mission.connect()
         mission.check_params(params)
     link = open_link(args.serial, args.baud)
@@ -217,6 +266,11 @@ def main_robot(argv: Sequence[str] | None = None) -> int:
         if args.print_mission_config:
             print(json.dumps(params.mission_config(), indent=2))
             return 0
+        if args.print_layout:
+            print(json.dumps(_foraging_layout(args.seed, params).to_dict()))
+            return 0
+        if args.tls_ca is not None and not (args.server or "").lower().startswith("wss://"):
+            raise ValueError(f"--tls-ca {args.tls_ca} needs a --server wss://HOST:PORT/robot")
         if (args.simulated is None) == (args.serial is None):
             raise ValueError("give exactly one of --serial PORT (a real robot) or --simulated N")
         if args.simulated is not None:
@@ -225,3 +279,18 @@ def main_robot(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"stigmax robot: error: {exc}", file=sys.stderr)
         return 2
+
+
+def main_robot_install(argv: Sequence[str] | None = None) -> int:
+    """The ``stigmax`` command of the robot install: ``stigmax robot ...`` only (the other
+    commands need the simulator, i.e. the full ``pip install stigmax``)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["robot"]:
+        return main_robot(argv[1:])
+    what = f"'stigmax {argv[0]}'" if argv and not argv[0].startswith("-") else "this"
+    print(
+        f"stigmax: {what} is not part of the robot install (stigmax-robot), which has only "
+        "'stigmax robot ...'; the other commands need the full framework: pip install stigmax",
+        file=sys.stderr,
+    )
+    return 0 if argv[:1] in (["-h"], ["--help"]) else 2

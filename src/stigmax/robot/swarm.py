@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -161,8 +162,10 @@ class SimulatedRobot:
         seed: int = 0,
         esp32: Mapping[str, Any] | None = None,
         realtime: bool = True,
+        tls_ca: str | os.PathLike[str] | None = None,
     ) -> None:
         self.robot_id = robot_id
+        self.tls_ca = tls_ca
         self.params = params
         self.realtime = bool(realtime)
         radius = params.agent_radius
@@ -214,7 +217,9 @@ class SimulatedRobot:
             self.link = open_link(self.mcu.port, ack_timeout=_LOCKSTEP_ACK_TIMEOUT_S)
         self.link.ping()  # the MCU answers with a hello (constants, scan angles, gripper)
         if self.url is not None:
-            self.mission = MissionLink(self.url, self.robot_id, self.token, loop=self._loop)
+            self.mission = MissionLink(
+                self.url, self.robot_id, self.token, loop=self._loop, tls_ca=self.tls_ca
+            )
             self.mission.connect()
             self.mission.check_params(self.params)
         self.policy.reset()  # a fresh episode, whatever the policy did before
@@ -371,6 +376,7 @@ def run_simulated_swarm(
     esp32: Mapping[str, Any] | None = None,
     progress: Callable[[FoodWorld, float], None] | None = None,
     realtime: bool = True,
+    tls_ca: str | os.PathLike[str] | None = None,
 ) -> SwarmResult:
     """Runs one simulated robot per entry of ``tokens`` against Mission Control at ``url``.
 
@@ -391,6 +397,8 @@ def run_simulated_swarm(
             so on; ``duration_s`` and ``progress`` count simulated seconds, so every robot takes
             exactly ``duration_s / dt`` steps whatever the machine's speed or load. Mission
             Control still ticks on its own (wall) clock.
+        tls_ca: PEM CA file that a ``wss://`` server's certificate must verify against (None:
+            the system's CAs).
     """
     if duration_s is None and until_delivered is None:
         raise ValueError("give duration_s or until_delivered, or the swarm would never stop")
@@ -404,7 +412,7 @@ def run_simulated_swarm(
     robots = [
         SimulatedRobot(
             rid, tok, url, policy_factory(i), params, world, layout, poses[i],
-            loop=loop, seed=seed + i, esp32=esp32, realtime=realtime,
+            loop=loop, seed=seed + i, esp32=esp32, realtime=realtime, tls_ca=tls_ca,
         )
         for i, (rid, tok) in enumerate(tokens.items())
     ]  # fmt: skip

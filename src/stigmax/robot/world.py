@@ -2,16 +2,19 @@
 
 :class:`FoodWorld` is every simulated MCU's gripper and every simulated camera of a swarm, so each
 item is taken once and each delivery counted once (thread-safe); :class:`Layout` is an arena in the
-robots' metres, :meth:`Layout.from_env` a ``foraging-v0`` reset's layout scaled. See
-``docs/robot.md``.
+robots' metres, :meth:`Layout.from_env` a ``foraging-v0`` reset's layout scaled (needs JAX),
+:meth:`Layout.load` one from a JSON/YAML file (no JAX: the robot install). See ``docs/robot.md``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -72,6 +75,89 @@ class Layout:
             circles=circles,
             rects=rects,
         )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The layout as plain JSON values (what :meth:`load` reads back)."""
+        return {
+            "arena_size": self.arena_size,
+            "nest": list(self.nest),
+            "nest_radius": self.nest_radius,
+            "items": np.asarray(self.items, np.float64).reshape(-1, 2).tolist(),
+            "circles": [list(c) for c in self.circles],
+            "rects": [list(r) for r in self.rects],
+        }
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], where: str = "layout") -> Layout:
+        """A layout from :meth:`to_dict`'s keys (``circles``, ``rects`` optional), validated:
+        errors name the key, the value and what is allowed."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where}: expected a mapping, got {type(data).__name__}")
+        keys = {"arena_size", "nest", "nest_radius", "items", "circles", "rects"}
+        unknown = sorted(str(k) for k in data if k not in keys)
+        if unknown:
+            raise ValueError(f"{where}: unknown key {unknown[0]!r}; allowed: {sorted(keys)}")
+        for key in ("arena_size", "nest", "nest_radius", "items"):
+            if key not in data:
+                raise ValueError(f"{where}: {key} is missing")
+        size = data["arena_size"]
+        if not (_finite(size) and size > 0):
+            raise ValueError(f"{where}: arena_size = {size!r}; allowed: a number > 0 (m)")
+
+        def rows(key: str, width: int, what: str) -> list[tuple[float, ...]]:
+            value = data.get(key, [])
+            try:
+                arr = np.asarray(value, np.float64).reshape(-1, width)
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: {key} must be a list of {what}") from None
+            ok = isinstance(value, list) and all(
+                isinstance(r, list) and len(r) == width and all(_finite(v) for v in r)
+                for r in value
+            )
+            if not ok:
+                raise ValueError(f"{where}: {key} must be a list of {what} (finite numbers, m)")
+            return [tuple(r) for r in arr.tolist()]
+
+        nest = data["nest"]
+        if not (isinstance(nest, list) and len(nest) == 2 and all(_finite(v) for v in nest)):
+            raise ValueError(f"{where}: nest = {nest!r}; allowed: [x, y] in m")
+        radius = data["nest_radius"]
+        if not (_finite(radius) and radius >= 0):
+            raise ValueError(f"{where}: nest_radius = {radius!r}; allowed: a number >= 0 (m)")
+        items = np.array(rows("items", 2, "[x, y] positions"), np.float64).reshape(-1, 2)
+        outside = (items < 0) | (items > size)
+        if outside.any():
+            i = int(np.argmax(outside.any(axis=1)))
+            raise ValueError(
+                f"{where}: items[{i}] = {items[i].tolist()} is outside the arena [0, {size}] m"
+            )
+        return cls(
+            arena_size=float(size),
+            nest=(float(nest[0]), float(nest[1])),
+            nest_radius=float(radius),
+            items=items,
+            circles=tuple(rows("circles", 3, "[cx, cy, radius] circles")),  # type: ignore[arg-type]
+            rects=tuple(rows("rects", 4, "[x_min, y_min, x_max, y_max] rectangles")),  # type: ignore[arg-type]
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Layout:
+        """Reads a layout file: JSON (``.json``) or YAML, with :meth:`to_dict`'s keys."""
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as e:
+            raise ValueError(f"layout file {p}: cannot read it ({e})") from None
+        try:
+            if p.suffix.lower() == ".json":
+                data = json.loads(text)
+            else:
+                import yaml
+
+                data = yaml.safe_load(text)
+        except Exception as e:
+            raise ValueError(f"layout file {p}: not valid JSON/YAML ({e})") from None
+        return cls.from_mapping(data, f"layout file {p}")
 
 
 def _finite(value: object) -> bool:
