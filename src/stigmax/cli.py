@@ -201,6 +201,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     overrides = parse_overrides(args.set)
     if args.resume is None and args.config is None:
         raise SystemExit("stigmax train: give a CONFIG file or --resume RUN")
+    if args.seeds is not None:
+        from stigmax.training.seeds import train_seeds
+
+        if args.resume is not None:
+            raise SystemExit(
+                "stigmax train: --seeds starts a new batch; resume one seed with --resume OUT/seed_K"
+            )
+        for run_dir in train_seeds(
+            args.config, args.seeds, overrides, out=args.out, max_updates=args.max_updates
+        ):
+            print(f"run: {run_dir}")
+        return 0
     run_dir = train(
         args.config, overrides, out=args.out, resume=args.resume, max_updates=args.max_updates
     )
@@ -358,6 +370,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default runs/<env>-<time>)")
     p.add_argument("--resume", metavar="RUN", help="continue RUN from its latest checkpoint")
     p.add_argument("--max-updates", type=int, help="stop after this many updates (resumable)")
+    p.add_argument(
+        "--seeds",
+        metavar="SEEDS",
+        help="train these seeds (e.g. 0-9 or 0,3,7) in one vmapped program; seed K goes to "
+        "OUT/seed_K",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(

@@ -122,13 +122,44 @@ UPDATE_METRICS = (
     "grad_norm_critic",
     "value_mean",
     "advantage_std",
+    "explained_variance",
     "reward_mean",
     "alive_share",
     "episodes",
     "stage",
     "promoted",
 )
-"""The metrics of every update (plus ``episode/<metric>`` means, and ``action_std`` for Box actions)."""
+"""The metrics of every update (plus ``episode/<metric>`` means, ``action_std`` for Box actions and
+``action_share/<k>_<v>`` for (Multi)Discrete ones: the share of alive agent-steps whose sub-action
+``k`` took value ``v``)."""
+
+
+# ------------------------------------------------------------------------------------------ diagnostics
+def explained_variance(values: Array, returns: Array, mask: Array) -> Array:
+    """``1 - Var(returns - values) / Var(returns)`` over ``mask``-True entries (raw scale).
+
+    1 is a perfect critic, 0 one no better than the mean return, negative a harmful one. A constant
+    return (zero variance) gives 0.
+    """
+    mu = masked_mean(returns, mask)
+    var_r = masked_mean(jnp.square(returns - mu), mask)
+    err = returns - values
+    var_e = masked_mean(jnp.square(err - masked_mean(err, mask)), mask)
+    return jnp.where(var_r > 1e-12, 1.0 - var_e / jnp.maximum(var_r, 1e-12), 0.0)
+
+
+def action_shares(nvec: tuple[int, ...], action: Array, mask: Array) -> dict[str, Array]:
+    """``{"action_share/<k>_<v>": share}``: how often sub-action ``k`` took value ``v``.
+
+    ``action`` is ``(T, B, K)`` (or ``(T, B)`` for one sub-action); shares are over ``mask``-True
+    agent-steps. A policy collapsing onto one action (e.g. turning in place) shows here first.
+    """
+    a = action.reshape((*mask.shape, -1))
+    out = {}
+    for k, n in enumerate(nvec):
+        for v in range(n):
+            out[f"action_share/{k}_{v}"] = masked_mean((a[..., k] == v).astype(jnp.float32), mask)
+    return out
 
 
 # ------------------------------------------------------------------------------------------ trainer
@@ -161,6 +192,7 @@ class MAPPO:
         # (a Discrete scalar, a Box's shape, clipped to its bounds).
         self.action_space = env.action_space()
         self.continuous = isinstance(self.action_space, Box)
+        self.action_nvec = () if self.continuous else action_nvec(env)
         self.batch = config.num_envs * env.num_agents
         self.steps_per_update = config.num_envs * config.rollout_len
         self.num_updates = max(1, config.total_env_steps // self.steps_per_update)
@@ -502,6 +534,9 @@ class MAPPO:
                     jnp.square(advantages - masked_mean(advantages, traj.alive)), traj.alive
                 )
             ),
+            "explained_variance": explained_variance(
+                self._raw_value(ts.value_stats, traj.value), returns, traj.alive
+            ),
         }
         return (actor_params, critic_params, actor_opt, critic_opt, stats), metrics
 
@@ -537,6 +572,8 @@ class MAPPO:
             "promoted": promote.astype(jnp.float32),
             **episode_means,
         }
+        if not self.continuous:
+            metrics.update(action_shares(self.action_nvec, traj.action, traj.alive))
         if self.continuous:
             # The Gaussian's std after the update (state-independent for the default head, so one
             # step on the rollout's first observations shows it): how much the policy still explores.
@@ -608,7 +645,9 @@ __all__ = [
     "Transition",
     "action_dim",
     "action_nvec",
+    "action_shares",
     "default_networks",
+    "explained_variance",
     "make_config",
     "make_train",
     "swarm_minibatch_indices",

@@ -1,6 +1,6 @@
 """Training: the train config (:mod:`.config`), its objects (:mod:`.setup`), the loop behind
 ``stigmax train`` (:mod:`.loop`), run directories and the policies in them (:mod:`.runs`),
-checkpoints (:mod:`.checkpoint`) and logs (:mod:`.runlog`)."""
+checkpoints (:mod:`.checkpoint`), logs (:mod:`.runlog`) and seeds as a batch (:mod:`.seeds`)."""
 
 from stigmax.training.config import (
     CHECKPOINT_DIR,
@@ -12,6 +12,7 @@ from stigmax.training.config import (
 )
 from stigmax.training.loop import make_policy_evaluator, train
 from stigmax.training.runs import is_run_dir, load_policy, load_run, make_policy
+from stigmax.training.seeds import parse_seeds, train_seeds
 from stigmax.training.setup import Phase, Setup, build, transfer
 
 __all__ = [
@@ -29,6 +30,8 @@ __all__ = [
     "load_run",
     "make_policy",
     "make_policy_evaluator",
+    "parse_seeds",
     "train",
+    "train_seeds",
     "transfer",
 ]
