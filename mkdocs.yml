@@ -88,7 +88,9 @@ nav:
   - Experiments: experiments.md
   - Performance: performance.md
   - Export: export.md
-  - Mission Control: mission.md
+  - Mission Control:
+      - Mission Control: mission.md
+      - Protocol: protocol.md
   - Robot:
       - The robot stack: robot.md
       - Serial protocol: serial_protocol.md

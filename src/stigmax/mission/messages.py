@@ -2,7 +2,7 @@
 
 One JSON object per WebSocket frame, tagged by its ``"type"`` key; anything malformed or out of
 range is refused with a :class:`MessageError` naming the field. Every message, its fields, the
-coordinates and the error codes are described in "Wire protocol" of docs/mission.md.
+coordinates, the error codes and the close codes are described in docs/protocol.md.
 """
 
 from __future__ import annotations
@@ -81,16 +81,17 @@ UNSUPPORTED_PROTOCOL_CLOSE_CODE: Final = 4002
 later frame of the connection can succeed; a client should not retry with the same version."""
 
 CLOSE_CODES: Final[dict[int, str]] = {
-    1000: "normal closure: the robot said bye, or the client closed",
+    1000: "normal closure: the robot said bye",
     1001: "going away: the server is stopping (robots reconnect)",
     1008: "policy violation: unauthenticated (no valid hello), or a path with no endpoint",
     1009: "message too big: a frame beyond the transport cap, closed before it is read",
-    1011: "internal error: an exception in this connection's handler (logged)",
+    1011: "internal error: an exception in this connection's handler (logged), keepalive timeout",
     REPLACED_CLOSE_CODE: "replaced: a newer connection of the same robot id took over",
-    UNSUPPORTED_PROTOCOL_CLOSE_CODE: "unsupported protocol: the hello's protocol is not this server's",
+    UNSUPPORTED_PROTOCOL_CLOSE_CODE: "unsupported protocol: the hello names another version",
 }
 """Every WebSocket close code Mission Control sends (the server's side of the connection), with
-what it means; 1000, 1001 and 1009 are sent by ``websockets`` itself."""
+what it means (docs/protocol.md); ``websockets`` itself sends 1001 (server stopping), 1009 (frame
+too big) and 1011 on a keepalive timeout."""
 
 _ROBOT_ID = re.compile(r"[A-Za-z0-9_.:-]+")
 _REPR_MAX = 40
