@@ -155,7 +155,12 @@ async def main():
     Path(spec["stats_out"]).write_text(json.dumps(out))
 
 
-asyncio.run(main())
+if spec["loop"] == "uvloop":
+    from stigmax.mission import aio
+
+    aio.run(main())  # what `stigmax mission-control` runs on
+else:
+    asyncio.run(main())
 """
 
 
@@ -498,7 +503,12 @@ def worker_main(argv: Sequence[str]) -> int:
     """Entry of a load process: ``bench_mission.py --_worker SPEC_JSON``; results to a file."""
     spec = json.loads(argv[0])
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    result = asyncio.run(_worker(spec))
+    if spec["loop"] == "uvloop":
+        from stigmax.mission import aio
+
+        result = aio.run(_worker(spec))
+    else:
+        result = asyncio.run(_worker(spec))
     Path(spec["out"]).write_text(json.dumps(result))
     print(json.dumps({"event": "done"}), flush=True)
     return 0
@@ -696,6 +706,7 @@ async def run_benchmark(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "tick_hz": args.tick_hz,
         "tokens": str(tokens_path),
         "stats_out": str(tmp / "server_stats.json"),
+        "loop": args.loop,
     }
     main_task = asyncio.current_task()
     if main_task is not None:  # SIGTERM cleans up like Ctrl-C (asyncio.run handles SIGINT)
@@ -743,6 +754,7 @@ async def run_benchmark(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
                 "arena_size": server_cfg["arena_size"],
                 "connect_timeout": 10.0,
                 "out": str(tmp / f"worker{k}.json"),
+                "loop": args.loop,
             }
             first += size
             child = await _spawn(
@@ -1044,6 +1056,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--data-dir", help="where to create the temporary mission store (default: system temp)"
     )
+    parser.add_argument(
+        "--loop",
+        choices=("uvloop", "asyncio"),
+        default="uvloop",
+        help="event loop of the server and the load processes (default uvloop, as the CLI)",
+    )
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="results JSON")
     return parser
 
@@ -1101,7 +1119,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     config = {
         k: getattr(args, k)
-        for k in ("robots", "hz", "duration", "warmup", "workers", "deposit_every", "patch_every")
+        for k in (
+            "robots",
+            "hz",
+            "duration",
+            "warmup",
+            "workers",
+            "deposit_every",
+            "patch_every",
+            "loop",
+        )
     }
     config["tick_hz"] = args.tick_hz
     payload = {

@@ -601,12 +601,12 @@ def test_a_failing_store_costs_one_connection_not_the_server(tmp_path: Path) -> 
             real = store.log_batch
             calls: list[list[Any]] = []
 
-            def flaky(telemetry: Any = (), deposits: Any = ()) -> list[bool]:
+            def flaky(telemetry: Any = (), deposits: Any = (), events: Any = ()) -> list[bool]:
                 if deposits:
                     calls.append(list(deposits))
                     if len(calls) == 1:
                         raise sqlite3.OperationalError("disk I/O error")
-                return real(telemetry, deposits)
+                return real(telemetry, deposits, events)
 
             store.log_batch = flaky  # type: ignore[method-assign]
             seq = await robot.deposit(1.0, 1.0, 0.5)

@@ -12,10 +12,11 @@ import contextlib
 import logging
 import math
 import os
+import random
 import ssl
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from types import TracebackType
 from typing import Any
 
@@ -43,6 +44,7 @@ from stigmax.mission.messages import (
 __all__ = [
     "REPLACED_CLOSE_CODE",
     "AuthenticationError",
+    "Backoff",
     "RobotClient",
     "TLSVerificationError",
     "client_tls_context",
@@ -94,6 +96,56 @@ def client_tls_context(url: str, ca_file: str | os.PathLike[str] | None) -> ssl.
     return ctx
 
 
+class Backoff:
+    """Jittered exponential backoff: the waits before reconnect attempts 0, 1, 2, ...
+
+    Attempt ``k`` waits ``d_k · (1 - jitter · u)`` with ``d_k = min(max_s, min_s · 2**k)`` and
+    ``u`` uniform in [0, 1) from ``rng``: a fleet that lost its server at the same moment comes
+    back spread over time instead of all at once ("Reconnect storms" in docs/mission.md).
+    ``jitter`` 0 is the plain doubling, 1 is "full jitter" (a wait anywhere in [0, d_k]).
+    """
+
+    def __init__(
+        self,
+        min_s: float = 0.05,
+        max_s: float = 2.0,
+        jitter: float = 0.5,
+        rng: random.Random | None = None,
+    ) -> None:
+        for name, value in (("min_backoff_s", min_s), ("max_backoff_s", max_s)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} = {value!r} is not allowed; allowed: a number > 0 (s)")
+        if max_s < min_s:
+            raise ValueError(
+                f"max_backoff_s = {max_s!r} is below min_backoff_s = {min_s!r}; "
+                "allowed: max_backoff_s >= min_backoff_s"
+            )
+        if not (isinstance(jitter, int | float) and 0.0 <= jitter <= 1.0):
+            raise ValueError(
+                f"backoff_jitter = {jitter!r} is not allowed; allowed: a number in [0, 1]"
+            )
+        self.min_s = float(min_s)
+        self.max_s = float(max_s)
+        self.jitter = float(jitter)
+        self.rng = rng if rng is not None else random.Random()
+        self.attempt = 0
+        """Attempts since the last :meth:`reset` (the next wait is for this one)."""
+
+    def ceiling(self, attempt: int) -> float:
+        """``d_k``: the longest wait before attempt ``attempt``."""
+        return min(self.max_s, self.min_s * 2.0 ** min(attempt, 64))
+
+    def next_delay(self) -> float:
+        """The wait before the next attempt (s); counts the attempt."""
+        d = self.ceiling(self.attempt)
+        self.attempt += 1
+        return d * (1.0 - self.jitter * self.rng.random())
+
+    def reset(self) -> None:
+        """After a successful connection: the next outage starts from ``min_s`` again."""
+        self.attempt = 0
+
+
 class RobotClient:
     """One robot's link to Mission Control.
 
@@ -101,6 +153,11 @@ class RobotClient:
     ``wss://`` for a server with TLS, whose certificate is verified against ``tls_ca``, a PEM CA
     file, or the system's CAs when None). Use ``async with RobotClient(...) as robot:`` or
     :meth:`connect` / :meth:`close`.
+
+    After a drop it reconnects with jittered exponential backoff (:class:`Backoff` from
+    ``min_backoff_s``, ``max_backoff_s``, ``backoff_jitter`` and ``rng``; a server that is
+    admitting too many handshakes answers HTTP 503 and the client backs off the same way).
+    ``sleep`` is how it waits (``asyncio.sleep``; tests pass a recorder).
     """
 
     def __init__(
@@ -116,6 +173,9 @@ class RobotClient:
         open_timeout_s: float = 5.0,
         max_errors_kept: int = 256,
         tls_ca: str | os.PathLike[str] | None = None,
+        backoff_jitter: float = 0.5,
+        rng: random.Random | None = None,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
     ) -> None:
         self.url = url
         self._tls = client_tls_context(url, tls_ca)
@@ -125,6 +185,9 @@ class RobotClient:
         self.reconnect = reconnect
         self.min_backoff_s = min_backoff_s
         self.max_backoff_s = max_backoff_s
+        self.backoff = Backoff(min_backoff_s, max_backoff_s, backoff_jitter, rng)
+        """The reconnect schedule (its ``attempt`` counts the tries of the current outage)."""
+        self._sleep = sleep
         self.open_timeout_s = open_timeout_s
         self._seq = int(seq_start) if seq_start is not None else time.time_ns() // 1000
         self._ws: ClientConnection | None = None
@@ -279,8 +342,14 @@ class RobotClient:
                 return
 
     async def _reconnect(self) -> bool:
-        delay = self.min_backoff_s
+        """Tries again after a jittered, growing wait each time (the first one too: a fleet
+        dropped at once must not come back at once); False when refused or closing."""
+        backoff = self.backoff
+        backoff.reset()
         while not self._closing:
+            await self._sleep(backoff.next_delay())
+            if self._closing:
+                return False
             try:
                 await self._open()
                 return True
@@ -292,8 +361,6 @@ class RobotClient:
                 log.debug("robot %s: reconnect failed: %r", self.robot_id, e)
             except asyncio.TimeoutError:
                 log.debug("robot %s: reconnect timed out", self.robot_id)
-            await asyncio.sleep(delay)
-            delay = min(self.max_backoff_s, 2 * delay)
         return False
 
     def _on_message(self, raw: str | bytes) -> None:

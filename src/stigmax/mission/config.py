@@ -177,6 +177,16 @@ class MissionConfig:
     """Deposits per compiled field call (more in one tick are applied in several calls)."""
     max_outbox: int = 256
     """Replies (acks, errors) queued per connection before the server stops reading it."""
+    hello_rate_hz: float = 200.0
+    """Robot handshakes admitted per second on average (a token bucket on the server's clock);
+    beyond it an upgrade is answered HTTP 503 and the robot retries after its backoff, so a
+    reconnect storm cannot starve the robots already connected ("Reconnect storms" in
+    docs/mission.md)."""
+    hello_burst: int = 50
+    """Robot handshakes admitted at once before ``hello_rate_hz`` applies (the bucket's size)."""
+    max_pending_hellos: int = 64
+    """Robot connections at most between their upgrade and the end of their hello; more
+    upgrades are answered HTTP 503 meanwhile."""
     hello_timeout_s: float = 10.0
     """A connection must authenticate within this time."""
     close_timeout_s: float = 2.0
@@ -225,6 +235,9 @@ class MissionConfig:
         _check_int("dashboard_max_cells", self.dashboard_max_cells, 8, 2048)
         _check_int("deposit_batch", self.deposit_batch, 1, 1 << 16)
         _check_int("max_outbox", self.max_outbox, 1)
+        _check_float("hello_rate_hz", self.hello_rate_hz, 0.0, 1e6, lo_open=True)
+        _check_int("hello_burst", self.hello_burst, 1, 1 << 20)
+        _check_int("max_pending_hellos", self.max_pending_hellos, 1, 1 << 20)
         _check_float("hello_timeout_s", self.hello_timeout_s, 0.0, lo_open=True)
         _check_float("close_timeout_s", self.close_timeout_s, 0.0, lo_open=True)
         if self.socket_send_buffer is not None:

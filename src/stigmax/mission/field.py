@@ -22,6 +22,7 @@ __all__ = [
     "MissionField",
     "TickSchedule",
     "cell_of",
+    "neighbour_summaries",
     "neighbour_summary",
     "patch_values",
 ]
@@ -83,6 +84,14 @@ def neighbour_summary(dist: np.ndarray, radius: float) -> tuple[int, float | Non
     """``(count, nearest)`` of the distances within ``radius`` (nearest None when none are)."""
     near = dist[dist <= radius]
     return int(near.size), (float(near.min()) if near.size else None)
+
+
+def neighbour_summaries(dist: np.ndarray, radius: float) -> tuple[np.ndarray, list[float | None]]:
+    """:func:`neighbour_summary` of every row of ``dist`` at once: counts and nearest ones."""
+    near = dist <= radius
+    counts = near.sum(axis=1)
+    nearest = np.where(near, dist, np.inf).min(axis=1, initial=np.inf).tolist()
+    return counts, [d if c else None for d, c in zip(nearest, counts.tolist(), strict=True)]
 
 
 class MissionField:
@@ -173,6 +182,40 @@ class MissionField:
             neighbours=neighbours,
             nearest=nearest,
         )
+
+    def patches(
+        self, xy: np.ndarray, neighbours: np.ndarray, nearest: Sequence[float | None]
+    ) -> list[Patch]:
+        """:meth:`patch` for many robots at once (``xy``: ``(n, 2)`` positions): the same
+        patches, cut from the host grid in one vectorised gather instead of one call each."""
+        n = len(xy)
+        if n == 0:
+            return []
+        g, r = self.config.grid_size, self.config.patch_radius
+        size = 2 * r + 1
+        pos = np.asarray(xy, np.float64).astype(np.float32)  # as cell_of: float32 division
+        cells = np.clip(np.floor(pos / self.cell).astype(np.int64), 0, g - 1)
+        cols, rows = cells[:, 0], cells[:, 1]
+        padded = np.zeros((g + 2 * r, g + 2 * r), np.float32)  # zeros outside, as patch_values
+        padded[r : r + g, r : r + g] = self.host
+        windows = np.lib.stride_tricks.sliding_window_view(padded, (size, size))
+        values = windows[rows, cols].reshape(n, size * size).tolist()
+        x0 = (cols - r).tolist()
+        y0 = (rows - r).tolist()
+        counts = np.asarray(neighbours).tolist()
+        tick = self.tick
+        return [
+            Patch(
+                tick=tick,
+                x0=x0[i],
+                y0=y0[i],
+                size=size,
+                values=values[i],
+                neighbours=counts[i],
+                nearest=nearest[i],
+            )
+            for i in range(n)
+        ]
 
 
 class TickSchedule:

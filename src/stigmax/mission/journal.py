@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from stigmax.mission.connection import RobotSession
 from stigmax.mission.messages import Ack, Deposit, RateLimiter, encode
-from stigmax.mission.store import MissionStore, TelemetryRow
+from stigmax.mission.store import EventRow, MissionStore, TelemetryRow
 
 if TYPE_CHECKING:
     from stigmax.mission.field import DepositXYA
@@ -32,7 +32,12 @@ WRITER_POLL_S = 0.25
 
 class EventLog:
     """Logs events to the store (never raises). Events strangers can cause (``noisy``) are
-    capped by a token bucket on ``clock``, so nobody can fill the disk with refusals."""
+    capped by a token bucket on ``clock``, so nobody can fill the disk with refusals.
+
+    While the :attr:`journal`'s writer runs, events join its group commit (a reconnect storm's
+    hundreds of connects cost a few fsyncs, and the acks of other robots do not queue behind
+    one fsync per connect); otherwise each is committed alone.
+    """
 
     def __init__(
         self,
@@ -42,6 +47,8 @@ class EventLog:
     ) -> None:
         self.store: MissionStore | None = None
         """The open store; None before start and after stop (events are then not logged)."""
+        self.journal: Journal | None = None
+        """The group-commit writer events go through while it runs (set by the server)."""
         self._stats = stats
         self._tick = tick
         self._noisy = RateLimiter(5.0, 20, clock)
@@ -53,7 +60,10 @@ class EventLog:
         *,
         detail: Mapping[str, Any] | None = None,
         noisy: bool = False,
+        direct: bool = False,
     ) -> None:
+        """Logs one event; ``direct`` commits it alone even while the journal runs (the
+        journal's own failures, which must not wait for the journal)."""
         if noisy and not self._noisy.allow():
             self._stats["events_suppressed"] += 1
             return
@@ -61,7 +71,11 @@ class EventLog:
         if store is None:
             return
         try:
-            await asyncio.to_thread(store.log_event, self._tick(), kind, robot_id, detail or {})
+            journal = self.journal
+            if journal is not None and journal.running and not direct:
+                await journal.event(self._tick(), kind, robot_id, detail)
+            else:
+                await asyncio.to_thread(store.log_event, self._tick(), kind, robot_id, detail or {})
         except Exception:
             log.exception("could not log event %r", kind)
 
@@ -90,6 +104,7 @@ class Journal:
         self._spawn = spawn
         self._deposits: list[tuple[RobotSession, Deposit]] = []
         self._telemetry: list[TelemetryRow] = []
+        self._queued_events: list[tuple[EventRow, asyncio.Future[None]]] = []
         self._pending: list[DepositXYA] = []
         self._wake = asyncio.Event()
         self._done = False
@@ -106,6 +121,21 @@ class Journal:
         self._telemetry.append(row)
         if len(self._telemetry) >= TELEMETRY_WAKE_ROWS:
             self._wake.set()
+
+    @property
+    def running(self) -> bool:
+        """Whether the writer task is up (between :meth:`start` and the end of :meth:`drain`)."""
+        return self._task is not None and not self._done
+
+    async def event(
+        self, tick: int, kind: str, robot_id: str | None, detail: Mapping[str, Any] | None
+    ) -> None:
+        """Queues an event for the next group commit and returns once it is durable."""
+        row = (tick, kind, robot_id, MissionStore.event_json(detail))  # not JSON: raises here
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._queued_events.append((row, fut))
+        self._wake.set()
+        await fut
 
     def take_pending(self) -> list[DepositXYA]:
         """The logged (and acked) deposits not yet applied; call it holding :attr:`lock`."""
@@ -132,7 +162,8 @@ class Journal:
                 pass
             self._wake.clear()
             await self.write()
-            if self._done and not self._deposits and not self._telemetry:
+            idle = not (self._deposits or self._telemetry or self._queued_events)
+            if self._done and idle:
                 return
 
     async def write(self) -> None:
@@ -142,18 +173,24 @@ class Journal:
         with a deposit in it loses its connection (1011) and resends after reconnecting. The
         server and the other robots go on.
         """
-        if not self._deposits and not self._telemetry:
+        if not self._deposits and not self._telemetry and not self._queued_events:
             return
         store = self.store
         assert store is not None
         async with self.lock:
             deposits, self._deposits = self._deposits, []
             telemetry, self._telemetry = self._telemetry, []
+            events, self._queued_events = self._queued_events, []
             tick = self._tick() + 1
             rows = [(s.robot_id, m.seq, tick, m.x, m.y, m.amount) for s, m in deposits]
             try:
-                fresh = await asyncio.to_thread(store.log_batch, telemetry, rows)
+                fresh = await asyncio.to_thread(
+                    store.log_batch, telemetry, rows, [row for row, _ in events]
+                )
             except Exception as e:
+                for _, fut in events:
+                    if not fut.done():
+                        fut.set_exception(e)
                 self._stats["exceptions"] += 1
                 log.exception("the mission store failed; %d deposits not logged", len(rows))
                 for session, _ in deposits:
@@ -161,9 +198,14 @@ class Journal:
                 for session in {id(s): s for s, _ in deposits}.values():
                     self._spawn(session.ws.close(1011, "mission store failed"))
                 await self._events(
-                    "exception", detail={"where": "store.log_batch", "error": repr(e)[:300]}
+                    "exception",
+                    detail={"where": "store.log_batch", "error": repr(e)[:300]},
+                    direct=True,
                 )
                 return
+            for _, fut in events:
+                if not fut.done():
+                    fut.set_result(None)
             for (session, msg), new in zip(deposits, fresh, strict=True):
                 if new:
                     self._pending.append((msg.x, msg.y, msg.amount))

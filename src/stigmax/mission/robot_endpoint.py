@@ -81,6 +81,9 @@ class RobotEndpoint:
             np.zeros(0, dtype=object),
             np.zeros((0, 2)),
         )
+        self._hello_bucket = RateLimiter(config.hello_rate_hz, config.hello_burst, clock)
+        self.pending_hellos = 0
+        """Robot connections between their upgrade and the end of their hello, right now."""
         self.handlers: dict[type[RobotMessage], Handler] = {
             Telemetry: self._on_telemetry,
             Deposit: self._on_deposit,
@@ -89,6 +92,28 @@ class RobotEndpoint:
             Hello: self._on_hello,
         }
         """The handler of each message type after authentication."""
+
+    # ------------------------------------------------------------------ admission
+
+    def admission(self) -> str | None:
+        """Whether one more robot handshake may start now: None, or why not (for an HTTP 503).
+
+        At most ``max_pending_hellos`` hellos in flight, at most ``hello_rate_hz`` (burst
+        ``hello_burst``) started per second: a reconnect storm is admitted at a bounded rate
+        while the robots already connected keep their acks (they pass no such check).
+        """
+        cfg = self.config
+        if self.pending_hellos >= cfg.max_pending_hellos:
+            return (
+                f"server busy: {self.pending_hellos} robot handshakes in progress "
+                f"(max_pending_hellos={cfg.max_pending_hellos}); retry after a backoff"
+            )
+        if not self._hello_bucket.allow():
+            return (
+                f"server busy: robot handshakes are admitted at hello_rate_hz={cfg.hello_rate_hz:g} "
+                f"(burst {cfg.hello_burst}); retry after a backoff"
+            )
+        return None
 
     # ------------------------------------------------------------------ authentication
 
@@ -182,10 +207,14 @@ class RobotEndpoint:
 
     async def serve(self, ws: ServerConnection) -> None:
         """One robot connection, from the hello to the close."""
-        robot_id = await self._authenticate(ws)
-        if robot_id is None:
-            return
-        await ws.send(self.welcome(robot_id), text=True)
+        self.pending_hellos += 1
+        try:
+            robot_id = await self._authenticate(ws)
+            if robot_id is None:
+                return
+            await ws.send(self.welcome(robot_id), text=True)
+        finally:
+            self.pending_hellos -= 1
         session = RobotSession(ws, robot_id, self.config.max_outbox, self._stats)
         old = self._registry.attach(session)
         if old is not None:  # half-open old link, or a second process with the same id

@@ -86,6 +86,7 @@ class MissionControl:
         self._background: set[asyncio.Task[None]] = set()
         self._events = EventLog(self._stats, self._current_tick, clock)
         self._journal = Journal(self._stats, self._events, self._current_tick, self._spawn)
+        self._events.journal = self._journal  # events join the group commit while it runs
         self._registry = RobotRegistry(config, clock)
         self._robots = RobotEndpoint(
             config,
@@ -428,7 +429,13 @@ class MissionControl:
                 return None  # websockets answers 426 Upgrade Required
             return connection.respond(404, "not found\n")
         if path == ROBOT_PATH:
-            return None
+            refusal = self._robots.admission()  # bounded handshakes: see reconnect storms
+            if refusal is None:
+                return None
+            self._stats["hellos_refused_busy"] += 1
+            response = connection.respond(503, refusal + "\n")
+            response.headers["Retry-After"] = "1"
+            return response
         if path == DASHBOARD_WS_PATH:
             origin = request.headers.get("Origin")
             if origin is not None and urlsplit(origin).netloc != request.headers.get("Host"):

@@ -161,6 +161,8 @@ TelemetryRow = tuple[str, int, int, float, float, float, float, bool, float, flo
 """``(robot_id, seq, tick, t, x, y, heading, carrying, v, omega)``."""
 DepositRow = tuple[str, int, int, float, float, float]
 """``(robot_id, seq, tick, x, y, amount)``."""
+EventRow = tuple[int, str, str | None, str]
+"""``(tick, kind, robot_id, detail)``, detail already JSON text (see :meth:`event_json`)."""
 
 
 def _chunks(rows: list[Any], n: int) -> list[list[Any]]:
@@ -303,6 +305,7 @@ class MissionStore(Closing):
         self,
         telemetry: Sequence[TelemetryRow] = (),
         deposits: Sequence[DepositRow] = (),
+        events: Sequence[EventRow] = (),
     ) -> list[bool]:
         """Logs telemetry and deposits in one transaction (a group commit); per deposit, whether
         it was new (False: ``(robot_id, seq)`` was logged before, or earlier in this batch).
@@ -315,6 +318,8 @@ class MissionStore(Closing):
         Args:
             telemetry: ``(robot_id, seq, tick, t, x, y, heading, carrying, v, omega)`` rows.
             deposits: ``(robot_id, seq, tick, x, y, amount)`` rows.
+            events: ``(tick, kind, robot_id, detail_json)`` rows, committed before this
+                returns, like deposits (many connects then cost one fsync, not one each).
         """
         for r in deposits:
             _require_finite(x=r[3], y=r[4], amount=r[5])
@@ -350,6 +355,12 @@ class MissionStore(Closing):
                         [v for r in chunk for v in (*r, now)],
                     )
                     inserted.update((rid, int(q)) for rid, q in cur.fetchall())
+                if events:
+                    conn.executemany(
+                        "INSERT INTO events (tick, kind, robot_id, detail, wall_time) "
+                        "VALUES (?, ?, ?, ?, ?)",
+                        [(int(t), k, rid, d, now) for t, k, rid, d in events],
+                    )
             except BaseException:
                 if conn.in_transaction:
                     conn.execute("ROLLBACK")
@@ -358,6 +369,7 @@ class MissionStore(Closing):
             self._pending_telemetry += len(telemetry)
             if (
                 deposits
+                or events
                 or self._pending_telemetry >= self.telemetry_batch
                 or self._clock() - self._batch_started >= self.telemetry_interval_s
             ):
@@ -396,7 +408,7 @@ class MissionStore(Closing):
         detail: Mapping[str, Any] | None = None,
     ) -> None:
         """Logs an event durably (it also commits pending telemetry); detail must be JSON."""
-        text = json.dumps(dict(detail or {}), allow_nan=False, sort_keys=True)
+        text = self.event_json(detail)
         with self._lock:
             self.conn.execute(
                 "INSERT INTO events (tick, kind, robot_id, detail, wall_time) "
@@ -404,6 +416,11 @@ class MissionStore(Closing):
                 (tick, kind, robot_id, text, self._wall_clock()),
             )
             self._commit()
+
+    @staticmethod
+    def event_json(detail: Mapping[str, Any] | None) -> str:
+        """An event's detail as the JSON text stored (ValueError/TypeError if it is not JSON)."""
+        return json.dumps(dict(detail or {}), allow_nan=False, sort_keys=True)
 
     # ------------------------------------------------------------------ reading
 
