@@ -155,7 +155,7 @@ def _foraging_layout(seed: int, params: SimParams) -> Any:
     from stigmax.robot.world import Layout
 
     try:
-        from stigmax.core.registry import make
+        from stigmax import make  # lazy: imports the simulator's registry (JAX) on first use
     except ModuleNotFoundError as e:  # the robot install has no simulator
         raise ValueError(
             "simulated robots default to foraging-v0's layout, which needs the simulator (the "
@@ -287,10 +287,14 @@ def main_robot_install(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["robot"]:
         return main_robot(argv[1:])
-    what = f"'stigmax {argv[0]}'" if argv and not argv[0].startswith("-") else "this"
-    print(
-        f"stigmax: {what} is not part of the robot install (stigmax-robot), which has only "
-        "'stigmax robot ...'; the other commands need the full framework: pip install stigmax",
-        file=sys.stderr,
+    usage = (
+        "usage: stigmax robot --policy POLICY ... (see 'stigmax robot --help'); the robot "
+        "install (stigmax-robot) has only this command, the others need the full framework: "
+        "pip install stigmax"
     )
-    return 0 if argv[:1] in (["-h"], ["--help"]) else 2
+    if argv[:1] in (["-h"], ["--help"]):
+        print(usage)
+        return 0
+    shown = f"'{argv[0]}' is not part of the robot install; " if argv else ""
+    print(f"stigmax: {shown}{usage}", file=sys.stderr)
+    return 2
