@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 ROOT = Path(__file__).resolve().parents[1]
-PRESETS = ("foraging", "flocking_ppo", "urban_coarse_gcn")
+PRESETS = ("foraging", "flocking_ppo", "urban_coarse_gcn", "search_track_ippo")
 
 
 def _time(fn: Callable[[], Any], repeats: int) -> float:
