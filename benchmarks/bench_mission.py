@@ -42,10 +42,11 @@ What it measures, and why this way
   processes outside the benchmark is reported too: above 0.1 core the run is flagged as not
   quiet (``quiet_machine``), since a shared machine moves the tail latencies a lot.
 
-The bar: p99 < 50 ms for ``deposit → ack`` and for ``patch_request → patch`` with 200
-robots at 10 Hz, and nothing lost. Writes ``benchmarks/results/mission_load.json``.
+The bar (issue 23): p99 < 20 ms for ``deposit → ack`` and for ``patch_request → patch`` with
+500 robots at 10 Hz, and nothing lost. ``--loop asyncio`` runs the server and the load on
+asyncio's own loop instead of uvloop (the before/after of that change, in one pass). Writes ``benchmarks/results/mission_load.json``.
 
-Run on a quiet machine: ``python benchmarks/bench_mission.py [--robots 200] [--hz 10]
+Run on a quiet machine: ``python benchmarks/bench_mission.py [--robots 500] [--hz 10]
 [--duration 30]``; for a quick check ``--robots 20 --duration 5 --out /tmp/mission.json``.
 """
 
@@ -72,8 +73,9 @@ from typing import Any
 
 import msgspec
 from websockets.asyncio.client import connect
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 
+from stigmax.mission.client import Backoff
 from stigmax.mission.messages import (
     PROTOCOL_VERSION,
     Bye,
@@ -86,7 +88,7 @@ from stigmax.mission.messages import (
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks/results/mission_load.json"
-BAR_P99_MS = 50.0
+BAR_P99_MS = 20.0
 OPERATOR_TOKEN = "bench-operator"
 QUIET_OTHER_CORES = 0.1  # more CPU than this used by other processes: not a quiet machine
 WORKER_FLAG = "--_worker"  # internal: this file re-run as a load process
@@ -94,7 +96,7 @@ WORKER_FLAG = "--_worker"  # internal: this file re-run as a load process
 # =========================================================================== the server process
 
 SERVER_CHILD = r"""
-import asyncio, json, os, signal, sys, time
+import asyncio, gc, json, os, signal, sys, time
 from pathlib import Path
 
 spec = json.loads(sys.argv[1])
@@ -104,6 +106,19 @@ enable_compilation_cache()  # as the CLI does: a warm cache makes the start (not
 from stigmax.mission.server import MissionConfig, MissionControl, load_tokens
 
 steps = []  # (monotonic start, seconds) of every loop step: measurement only, no behaviour change
+handled = []  # (monotonic start of a step, frames the server had read by then)
+gc_pauses = []  # (generation, monotonic start, seconds) of every cyclic GC run: measurement only
+_gc_started = [0.0]
+
+
+def _gc_watch(phase, info):
+    if phase == "start":
+        _gc_started[0] = time.monotonic()
+    else:
+        gc_pauses.append((info["generation"], _gc_started[0], time.monotonic() - _gc_started[0]))
+
+
+gc.callbacks.append(_gc_watch)
 _step = getattr(MissionControl, "_step", None)
 if _step is not None:
     async def _timed_step(self, *args, **kwargs):
@@ -112,6 +127,7 @@ if _step is not None:
             return await _step(self, *args, **kwargs)
         finally:
             steps.append((t0, time.monotonic() - t0))
+            handled.append((t0, self._stats["messages"]))
 
     MissionControl._step = _timed_step
 
@@ -136,14 +152,19 @@ async def main():
     loop.add_reader(fd, orphan_watch)
     cfg = MissionConfig(
         host="127.0.0.1",
-        port=0,
+        port=int(spec.get("port", 0)),
         data_dir=Path(spec["data_dir"]),
         tick_hz=float(spec["tick_hz"]),
         robot_tokens=load_tokens(spec["tokens"]),
         operator_token=os.environ["BENCH_OPERATOR_TOKEN"],
+        **spec.get("config", {}),
     )
     t0 = time.monotonic()
     async with MissionControl(cfg) as mc:
+        if spec.get("settle_gc", True):
+            from stigmax.mission import aio
+
+            aio.settle_gc()  # as `stigmax mission-control` does once the server is up
         limits = {"rate_hz": cfg.rate_hz, "rate_burst": cfg.rate_burst,
                   "arena_size": cfg.arena_size, "grid_size": cfg.grid_size,
                   "patch_radius": cfg.patch_radius, "tick_hz": cfg.tick_hz}
@@ -151,7 +172,8 @@ async def main():
                           "config": limits}), flush=True)
         await done.wait()
         t_stop = time.monotonic()
-    out = {"stats": mc.stats, "steps": steps, "stop_s": time.monotonic() - t_stop}
+    out = {"stats": mc.stats, "steps": steps, "handled": handled, "gc": gc_pauses,
+           "stop_s": time.monotonic() - t_stop}
     Path(spec["stats_out"]).write_text(json.dumps(out))
 
 
@@ -436,13 +458,29 @@ async def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     t0 = time.monotonic()
     gate = asyncio.Semaphore(16)  # a few handshakes at a time, like robots booting
 
+    refused_503 = 0
+
     async def connect(r: SimRobot) -> None:
-        async with gate:
-            await r.connect(spec["url"], spec["connect_timeout"])
+        """Retried with the robot client's backoff while the server's admission answers 503."""
+        nonlocal refused_503
+        backoff = Backoff(0.05, 2.0, 1.0)
+        while True:
+            async with gate:
+                try:
+                    await r.connect(spec["url"], spec["connect_timeout"])
+                    return
+                except InvalidStatus as e:
+                    if e.response.status_code != 503:
+                        raise
+                    refused_503 += 1
+            await asyncio.sleep(backoff.next_delay())
 
     await asyncio.gather(*(connect(r) for r in robots))
     connect_s = time.monotonic() - t0
-    print(json.dumps({"event": "ready", "connect_s": connect_s}), flush=True)
+    print(
+        json.dumps({"event": "ready", "connect_s": connect_s, "refused_503": refused_503}),
+        flush=True,
+    )
 
     order = asyncio.ensure_future(lines.get())
     aborted = asyncio.ensure_future(abort.wait())
@@ -707,6 +745,7 @@ async def run_benchmark(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "tokens": str(tokens_path),
         "stats_out": str(tmp / "server_stats.json"),
         "loop": args.loop,
+        "settle_gc": not args.no_settle_gc,
     }
     main_task = asyncio.current_task()
     if main_task is not None:  # SIGTERM cleans up like Ctrl-C (asyncio.run handles SIGINT)
@@ -769,7 +808,8 @@ async def run_benchmark(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         readies = await asyncio.gather(*(c.event(connect_timeout, "connecting") for c in workers))
         print(
             f"{n} robots connected over {w} load process(es) in "
-            f"{max(r['connect_s'] for r in readies):.1f} s",
+            f"{max(r['connect_s'] for r in readies):.1f} s "
+            f"({sum(r.get('refused_503', 0) for r in readies)} handshakes answered 503 first)",
             flush=True,
         )
 
@@ -855,6 +895,11 @@ async def run_benchmark(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     unacked_keys = [k for r in results for k in r["unacked_keys"]]
     store = verify_store(data_dir / "mission.sqlite", deposits, unacked_keys, sent["telemetry"])
     steps = [(s, d) for s, d in server_out["steps"] if s in window]
+    handled = [(s, m) for s, m in server_out.get("handled", []) if s in window]
+    # Frames the server read during the window over the CPU it used then: a cost per frame that
+    # holds on a loaded machine too (CPU time counts only while the server runs).
+    read_in_window = handled[-1][1] - handled[0][1] if len(handled) > 1 else 0
+    span = handled[-1][0] - handled[0][0] if len(handled) > 1 else 0.0
     starts = [s for s, _ in steps]
     intervals = [1e3 * (b - a) for a, b in itertools.pairwise(starts)]
     rss_window = [v for ts, v in samples if ts in window]
@@ -904,6 +949,12 @@ async def run_benchmark(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "server": {
             "pid": pids["server"],
             "cpu_percent_of_one_core": 100 * (cpu1["server"] - cpu0["server"]) / elapsed,
+            "frames_read_per_s": read_in_window / span if span else None,
+            "cpu_us_per_frame_read": (
+                1e6 * (cpu1["server"] - cpu0["server"]) / (read_in_window * elapsed / span)
+                if read_in_window and span
+                else None
+            ),
             "rss_mib_end": mem_end.get("VmRSS"),
             "rss_mib_max_sampled": max(rss_window) if rss_window else None,
             "rss_mib_before_stop": mem_before_stop.get("VmRSS"),
@@ -911,6 +962,20 @@ async def run_benchmark(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             "ticks": len(steps),
             "tick_ms": summarize_ms([1e3 * d for _, d in steps]),
             "tick_interval_ms": summarize_ms(intervals),
+            "gc_pauses_in_window": {
+                f"gen{g}": {
+                    "count": len(
+                        p := [
+                            1e3 * d
+                            for gg, t, d in server_out.get("gc", [])
+                            if gg == g and t in window
+                        ]
+                    ),
+                    "total_ms": sum(p),
+                    "max_ms": max(p) if p else 0.0,
+                }
+                for g in (0, 1, 2)
+            },
             "stats": stats,
         },
         "load_processes": {
@@ -986,6 +1051,21 @@ def print_report(args: argparse.Namespace, r: dict[str, Any], ok: bool, why: lis
     print(f"messages/s clients -> server: {m['clients_to_server']:,.0f} ({by_in})")
     print(f"messages/s server -> clients: {m['server_to_clients']:,.0f} ({by_out})")
     s = r["server"]
+    gcp = s["gc_pauses_in_window"]
+    print(
+        "server GC in the window: "
+        + ", ".join(
+            f"gen{g} {gcp[f'gen{g}']['count']}x (max {gcp[f'gen{g}']['max_ms']:.1f} ms)"
+            for g in (0, 1, 2)
+        )
+    )
+    if s.get("cpu_us_per_frame_read") is not None:
+        print(
+            f"server read {s['frames_read_per_s']:,.0f} frames/s at "
+            f"{s['cpu_us_per_frame_read']:.0f} us of CPU per frame read (all its threads, "
+            "replies, ticks and commits included)"
+        )
+    s = r["server"]
     load_cpu = " + ".join(
         f"{v:.0f}%" for v in r["load_processes"]["cpu_percent_of_one_core"].values()
     )
@@ -1036,7 +1116,7 @@ def _versions() -> dict[str, str]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robots", type=int, default=200, help="simulated robots (default 200)")
+    parser.add_argument("--robots", type=int, default=500, help="simulated robots (default 500)")
     parser.add_argument("--hz", type=float, default=10.0, help="steps per robot per second")
     parser.add_argument("--duration", type=float, default=30.0, help="measured seconds")
     parser.add_argument("--warmup", type=float, default=5.0, help="unmeasured seconds of load")
@@ -1061,6 +1141,11 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("uvloop", "asyncio"),
         default="uvloop",
         help="event loop of the server and the load processes (default uvloop, as the CLI)",
+    )
+    parser.add_argument(
+        "--no-settle-gc",
+        action="store_true",
+        help="leave the server's start-up objects to the cyclic GC (the code before issue 23)",
     )
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="results JSON")
     return parser
@@ -1128,6 +1213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "deposit_every",
             "patch_every",
             "loop",
+            "no_settle_gc",
         )
     }
     config["tick_hz"] = args.tick_hz

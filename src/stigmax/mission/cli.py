@@ -80,6 +80,7 @@ async def _serve(cfg: MissionConfig) -> None:
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, done.set)
     async with MissionControl(cfg) as mc:
+        aio.settle_gc()  # the server is up: a full GC must not stall the loop (see aio)
         if not is_loopback(cfg.host) and not cfg.tls:
             print(
                 f"warning: listening on {cfg.host} without TLS; tokens travel in clear over "
