@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import signal
 import ssl
 import subprocess
 import sys
@@ -185,6 +186,24 @@ def test_the_cli_refuses_a_certificate_without_its_key(tmp_path: Path, pki: Pki)
     assert done.returncode == 2
     assert "tls_cert is set but tls_key is not" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_the_cli_serves_tls_and_prints_wss_and_https_urls(tmp_path: Path, pki: Pki) -> None:
+    code = "import sys; from stigmax.mission.cli import main_mission_control as m; sys.exit(m())"
+    cmd = [sys.executable, "-c", code, "--tls-cert", str(pki.cert_file),
+           "--tls-key", str(pki.key_file), "--data-dir", str(tmp_path / "mission"),
+           "--host", "0.0.0.0", "--port", "0"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        lines = [proc.stdout.readline() for _ in range(2)]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    assert lines[0].startswith("Mission Control dashboard: https://127.0.0.1:"), lines
+    assert lines[1].startswith("robots connect to: wss://127.0.0.1:"), lines
+    assert "without TLS" not in err  # the clear-text warning is for ws:// beyond loopback only
+    assert proc.returncode == 0, err[-2000:]
 
 
 @contextlib.contextmanager
