@@ -84,7 +84,7 @@ class TimedRobot(RobotClient):
             self.resent.update(self._unacked)
         return welcome
 
-    def _on_message(self, raw: str | bytes) -> None:
+    def _on_message(self, raw: str | bytes) -> bool:
         now = time.monotonic()
         with contextlib.suppress(MessageError):
             msg = decode_server_message(raw)
@@ -95,7 +95,7 @@ class TimedRobot(RobotClient):
                     self.resent_acked += 1
                 elif t0 is not None:
                     self.acks.append((t0, 1e3 * (now - t0)))
-        super()._on_message(raw)
+        return super()._on_message(raw)
 
     async def step(self, x: float, y: float) -> None:
         """One control step: telemetry (dropped while offline) and a deposit (kept until acked)."""

@@ -282,3 +282,82 @@ def test_vectorised_patches_equal_the_one_robot_patch() -> None:
     ]
     assert fast == slow
     assert field.patches(np.zeros((0, 2)), np.zeros(0, int), []) == []
+
+
+# ---------------------------------------------------------------------------- resends
+
+
+def test_a_backlog_is_resent_at_the_clients_pace_not_past_the_servers_rate_limit(
+    tmp_path: Path,
+) -> None:
+    """20 deposits made while the link is down, a server that allows 8 frames at once and a
+    clock that stands still: after the reconnect the client resends ``resend_burst`` (5), then
+    5 more per second of its clock, so none is refused ``rate_limited`` and all are acked.
+    (Resending all 20 at once, as before, got 12 of them refused.)"""
+    clock = FakeClock()
+    cfg = config(tmp_path, rate_burst=8)
+    gate = asyncio.Event()
+
+    async def body() -> None:
+        async def held_sleep(seconds: float) -> None:
+            await gate.wait()  # the reconnect waits until the backlog is built
+
+        async with MissionControl(cfg, clock=clock) as mc:
+            robot = RobotClient(
+                mc.url,
+                "r1",
+                "t1",
+                sleep=held_sleep,
+                clock=clock,
+                resend_rate_hz=5.0,
+                resend_burst=5,
+            )
+            await robot.connect()
+            ws = robot.connection
+            assert ws is not None and ws.transport is not None
+            ws.transport.abort()  # the link dies
+            for _ in range(100):
+                if not robot.connected:
+                    break
+                await asyncio.sleep(0.01)
+            assert not robot.connected
+            seqs = [await robot.deposit(1.0, 1.0, 0.1) for _ in range(20)]
+            gate.set()
+            await robot.wait_connected()
+
+            def logged() -> int:
+                return mc.stats.get("deposits_logged", 0)
+
+            await _until(lambda: logged() == 5 and len(robot.unacked) == 15)
+            await robot.send_telemetry(1.0, 1.0, 0.0)  # a message sent, but no budget left
+            await asyncio.sleep(0.2)
+            assert logged() == 5
+            for k in range(3):
+                clock.advance(1.0)  # 5 more tokens for the client, a full bucket for the server
+                await robot.send_telemetry(1.0, 1.0, 0.0)  # the next message spends them
+                await _until(lambda k=k: logged() == 10 + 5 * k)
+            await robot.wait_acked()
+            assert mc.stats.get("error.rate_limited", 0) == 0
+            assert sorted(r.seq for r in mc.store.deposits_after(0)) == seqs
+            await robot.close()
+
+    run(body())
+
+
+async def _until(cond: Any, timeout: float = 5.0) -> None:
+    async def loop() -> None:
+        while not cond():
+            await asyncio.sleep(0.01)
+
+    await asyncio.wait_for(loop(), timeout)
+
+
+def test_resend_settings_are_validated() -> None:
+    for kwargs, needle in (
+        ({"resend_rate_hz": 0.0}, "resend_rate_hz = 0.0"),
+        ({"ack_timeout_s": float("nan")}, "ack_timeout_s = nan"),
+        ({"resend_burst": 0}, "resend_burst = 0"),
+    ):
+        with pytest.raises(ValueError, match="allowed") as e:
+            RobotClient("ws://127.0.0.1:1/robot", "r1", "t1", **kwargs)
+        assert needle in str(e.value)

@@ -35,6 +35,7 @@ from stigmax.mission.messages import (
     MessageError,
     Patch,
     PatchRequest,
+    RateLimiter,
     Telemetry,
     Welcome,
     decode_server_message,
@@ -158,6 +159,12 @@ class RobotClient:
     ``min_backoff_s``, ``max_backoff_s``, ``backoff_jitter`` and ``rng``; a server that is
     admitting too many handshakes answers HTTP 503 and the client backs off the same way).
     ``sleep`` is how it waits (``asyncio.sleep``; tests pass a recorder).
+
+    Un-acked deposits go out again after a reconnect at ``resend_rate_hz`` (``resend_burst`` at
+    once; the budget is spent after every ack and every message sent), so a long outage's backlog
+    does not burst past the server's per-robot rate limit (``rate_hz`` 50 by default, of which a
+    10 Hz robot uses about 22); one not acked within ``ack_timeout_s`` on ``clock`` is sent again
+    the same way (the server drops what it refuses and logs a resend only once).
     """
 
     def __init__(
@@ -176,7 +183,18 @@ class RobotClient:
         backoff_jitter: float = 0.5,
         rng: random.Random | None = None,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        resend_rate_hz: float = 20.0,
+        resend_burst: int = 20,
+        ack_timeout_s: float = 5.0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        for name, value in (("resend_rate_hz", resend_rate_hz), ("ack_timeout_s", ack_timeout_s)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} = {value!r} is not allowed; allowed: a number > 0")
+        if isinstance(resend_burst, bool) or not isinstance(resend_burst, int) or resend_burst < 1:
+            raise ValueError(
+                f"resend_burst = {resend_burst!r} is not allowed; allowed: an int >= 1"
+            )
         self.url = url
         self._tls = client_tls_context(url, tls_ca)
         self._tls_ca = None if tls_ca is None else os.fspath(tls_ca)
@@ -188,6 +206,10 @@ class RobotClient:
         self.backoff = Backoff(min_backoff_s, max_backoff_s, backoff_jitter, rng)
         """The reconnect schedule (its ``attempt`` counts the tries of the current outage)."""
         self._sleep = sleep
+        self.ack_timeout_s = float(ack_timeout_s)
+        self._clock = clock
+        self._resend_budget = RateLimiter(resend_rate_hz, resend_burst, clock)
+        self._sent_at: dict[int, float] = {}  # seq -> when last sent on the current connection
         self.open_timeout_s = open_timeout_s
         self._seq = int(seq_start) if seq_start is not None else time.time_ns() // 1000
         self._ws: ClientConnection | None = None
@@ -310,12 +332,42 @@ class RobotClient:
         self._ws = ws
         self._connected.set()
         self.connections += 1
-        for seq in sorted(self._unacked):  # a copy: deposit() may add while we await
-            deposit = self._unacked.get(seq)
-            if deposit is not None:
-                with contextlib.suppress(ConnectionClosed):
-                    await ws.send(encode(deposit), text=True)
+        self._sent_at.clear()  # nothing is in flight on this connection yet
+        await self._resend(ws)
         return msg
+
+    def _overdue(self, limit: float) -> list[Deposit]:
+        """Up to ``limit`` un-acked deposits, oldest first, not sent on this connection yet or
+        sent more than ``ack_timeout_s`` ago (the server dropped it, say ``rate_limited``)."""
+        now = self._clock()
+        out: list[Deposit] = []
+        for seq, deposit in self._unacked.items():  # insertion order: seq order
+            sent = self._sent_at.get(seq)
+            if sent is None or now - sent >= self.ack_timeout_s:
+                out.append(deposit)
+                if len(out) >= limit:
+                    break
+        return out
+
+    async def _resend(self, ws: ClientConnection) -> None:
+        """Sends the overdue deposits the resend budget allows (``resend_rate_hz``, burst
+        ``resend_burst``, on ``clock``). Called after a reconnect, after every ack and after
+        every message the robot sends: a long outage's backlog drains at a bounded rate instead
+        of one burst past the server's rate limit, and a deposit the server dropped goes out
+        again once ``ack_timeout_s`` has passed."""
+        budget = self._resend_budget
+        if budget.tokens < 1.0:
+            return
+        due = self._overdue(math.floor(budget.tokens))
+        now = self._clock()
+        for deposit in due:  # all marked before the first await: no twin sends them too
+            budget.allow()
+            self._sent_at[deposit.seq] = now
+        for deposit in due:
+            try:
+                await ws.send(encode(deposit), text=True)
+            except ConnectionClosed:
+                return
 
     async def _run(self) -> None:
         """Receives until the link drops, then reconnects with backoff (unless closing)."""
@@ -324,7 +376,8 @@ class RobotClient:
             if ws is not None:
                 try:
                     async for raw in ws:
-                        self._on_message(raw)
+                        if self._on_message(raw) and self._unacked:
+                            await self._resend(ws)
                 except ConnectionClosed:
                     pass
                 if self._ws is ws:
@@ -363,18 +416,21 @@ class RobotClient:
                 log.debug("robot %s: reconnect timed out", self.robot_id)
         return False
 
-    def _on_message(self, raw: str | bytes) -> None:
+    def _on_message(self, raw: str | bytes) -> bool:
+        """Handles one server frame; True when it was an ack."""
         try:
             msg = decode_server_message(raw)
         except MessageError as e:
             log.warning("robot %s: unreadable server message: %s", self.robot_id, e)
-            return
+            return False
         if isinstance(msg, Ack):
             self.acked += 1
             self._unacked.pop(msg.seq, None)
+            self._sent_at.pop(msg.seq, None)
             if not self._unacked:
                 self._all_acked.set()
-        elif isinstance(msg, Patch):
+            return True
+        if isinstance(msg, Patch):
             self.latest_patch = msg
             self._patch_event.set()
         elif isinstance(msg, Error):
@@ -382,8 +438,10 @@ class RobotClient:
             log.info("robot %s: server refused a message: %s", self.robot_id, msg.message)
         elif isinstance(msg, Welcome):
             self.welcome = msg
+        return False
 
     async def _send(self, msg: Any) -> bool:
+        """Sends ``msg``, then one overdue deposit if there is one (see :meth:`_resend`)."""
         ws = self._ws
         if ws is None:
             return False
@@ -391,6 +449,8 @@ class RobotClient:
             await ws.send(encode(msg), text=True)
         except ConnectionClosed:
             return False
+        if self._unacked:
+            await self._resend(ws)
         return True
 
     # ------------------------------------------------------------------ messages
@@ -439,6 +499,8 @@ class RobotClient:
                     )
         msg = Deposit(seq=self._next_seq(), **values)
         self._unacked[msg.seq] = msg
+        if self._ws is not None:
+            self._sent_at[msg.seq] = self._clock()
         self._all_acked.clear()
         await self._send(msg)  # if the link is down, the reconnect resends it
         return msg.seq
