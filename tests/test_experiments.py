@@ -163,8 +163,9 @@ def test_level_labels() -> None:
 
 # ----------------------------------------------------------------------------------- analyses
 def frame_of(groups: dict[str, list[float]], factor: str = "policy") -> pd.DataFrame:
+    """Episodes of scripted policies (no training seed): every episode is a unit."""
     rows = [
-        {factor: k, "train_seed": 0, "episode": i, "m": v}
+        {factor: k, "train_seed": None, "episode": i, "m": v}
         for k, vs in groups.items()
         for i, v in enumerate(vs)
     ]
@@ -210,7 +211,7 @@ def test_wilcoxon_pairs_matched_episodes_and_counts_signs() -> None:
 def test_spearman_by_level_and_anova_expectation() -> None:
     frame = pd.DataFrame(
         [
-            {"size": s, "pher": p, "m": s * (2 if p else 0.3) + e, "train_seed": 0, "episode": e}
+            {"size": s, "pher": p, "m": s * (2 if p else 0.3) + e, "train_seed": None, "episode": e}
             for s in (1, 2, 4, 8)
             for p in (True, False)
             for e in range(5)
@@ -230,6 +231,119 @@ def test_spearman_by_level_and_anova_expectation() -> None:
         0.05,
     )
     assert not a["checks"][0]["passed"] and a["result"]["eta_squared"] > 0
+
+
+def trained_frame(seed_means: dict[str, list[float]], episodes: int = 20) -> pd.DataFrame:
+    """Episodes of trained policies: seed ``s`` of level ``k`` scores ``seed_means[k][s]`` + noise."""
+    rng = np.random.default_rng(1)
+    return pd.DataFrame(
+        [
+            {"policy": k, "train_seed": s, "episode": e, "cell": f"{k}", "m": mu + rng.normal()}
+            for k, means in seed_means.items()
+            for s, mu in enumerate(means)
+            for e in range(episodes)
+        ]
+    )
+
+
+def test_units_average_a_seed_and_keep_scripted_episodes() -> None:
+    from stigmax.experiments.analysis import units
+
+    frame = pd.concat(
+        [trained_frame({"mappo": [10.0, 20.0]}, episodes=4), frame_of({"rules": [1.0, 2.0, 3.0]})]
+    )
+    u = units(frame, "m", ["policy"])
+    seeds = u[u.unit == "seed"].sort_values("train_seed")
+    assert list(seeds.episodes) == [4, 4]
+    want = frame[frame.policy == "mappo"].groupby("train_seed").m.mean().to_numpy()
+    np.testing.assert_allclose(seeds.m.to_numpy(), want)
+    assert list(u[u.unit == "episode"].m) == [1.0, 2.0, 3.0]
+
+
+def test_trained_levels_are_tested_on_seeds_not_episodes() -> None:
+    # The foraging report's case: seeds 115, 95 and 0 (collapsed) against the rules' 92.8. Counted
+    # per episode (60 rows) the learned swarm "differs"; per seed the three values decide nothing.
+    rules = list(92.8 + np.random.default_rng(2).normal(0, 8, 20))
+    frame = pd.concat([trained_frame({"mappo": [115.0, 95.0, 0.0]}), frame_of({"rules": rules})])
+    spec = {"test": "welch", "metric": "m", "factor": "policy", "reference": "rules"}
+    r = run_analysis(frame, spec | {"expect": {"mappo": "higher"}}, 0.05)
+    assert r["result"]["mappo"]["n"] == 3 and r["result"]["reference"]["n"] == 20
+    assert r["checks"][0]["status"] == "inconclusive" and not r["checks"][0]["passed"]
+    assert "power" in r["checks"][0]["why"] and verdict(r["checks"]) == "inconclusive"
+    assert "mappo: 3 seeds" in r["summary"] and "20 episodes (scripted" in r["summary"]
+    naive = frame.assign(train_seed=None)  # every episode its own unit: the old analysis
+    old = run_analysis(naive, spec | {"expect": {"mappo": "lower"}}, 0.05)
+    assert old["checks"][0]["passed"]  # 60 episodes made it "significant"
+    # Ten seeds that all beat the rules decide it.
+    many = pd.concat(
+        [trained_frame({"mappo": [110.0 + i for i in range(10)]}), frame_of({"rules": rules})]
+    )
+    good = run_analysis(many, spec | {"expect": {"mappo": "higher"}}, 0.05)
+    assert good["checks"][0]["status"] == "passed" and verdict(good["checks"]) == "reproduced"
+    bad = run_analysis(many, spec | {"expect": {"mappo": "lower"}}, 0.05)
+    assert bad["checks"][0]["status"] == "failed" and verdict(bad["checks"]) == "not reproduced"
+
+
+def test_mixedlm_and_paired_seeds_and_iqm_over_runs() -> None:
+    frame = trained_frame({"on": [10.0, 12.0, 11.0, 13.0, 12.5, 11.5], "off": [1.0] * 6})
+    frame = frame.rename(columns={"policy": "pheromone"}).assign(policy="mappo")
+    spec = {"test": "mixedlm", "metric": "m", "factor": "pheromone", "reference": "off"}
+    r = run_analysis(frame, spec | {"expect": {"on": "higher"}}, 0.05)
+    assert r["checks"][0]["status"] == "passed"
+    assert r["result"]["effects"]["on"]["coef"] == pytest.approx(
+        frame[frame.pheromone == "on"].m.mean() - frame[frame.pheromone == "off"].m.mean()
+    )
+    scripted = frame_of({"on": [1.0, 2.0], "off": [0.0, 1.0]}, "pheromone")
+    with pytest.raises(ValueError, match="trained policy"):
+        run_analysis(scripted, spec, 0.05)
+    # Paired over seeds: 6 seeds give p >= 1/32, 3 seeds cannot reach 0.05 at all.
+    w = {"test": "wilcoxon", "metric": "m", "factor": "pheromone", "a": "on", "b": "off"}
+    six = run_analysis(frame, w | {"expect": "higher"}, 0.05)
+    assert six["result"]["pairs"] == 6 and six["result"]["unit"] == "seeds"
+    assert six["checks"][0]["status"] == "passed"
+    three = run_analysis(frame[frame.train_seed < 3], w | {"expect": "higher"}, 0.05)
+    assert three["checks"][0]["status"] == "inconclusive"
+    iqm = run_analysis(
+        frame, {"test": "iqm", "metric": "m", "factor": "pheromone", "reference": "off"}, 0.05
+    )
+    on = iqm["result"]["on"]
+    assert on["runs"] == 6 and on["unit"] == "seed" and len(on["seed_means"]) == 6
+    assert on["p_improvement"]["p_improve"] == 1.0
+    assert "over 6 seeds" in iqm["summary"]
+
+
+def test_report_flags_a_seed_that_failed_to_learn(tmp_path: Path) -> None:
+    from stigmax.experiments.report import seed_rows
+
+    raw = tiny_raw()
+    raw["studies"] = raw["studies"][:1]
+    exp = parse(raw)
+    study = exp.studies[0]
+    metric = study.metrics[0]
+    rows = [
+        {
+            "policy": "ppo",
+            "train_seed": s,
+            "cell": "c",
+            "episode": e,
+            **{m: 0.0 for m in study.metrics},
+        }
+        | {metric: mu}
+        for s, mu in enumerate([50.0, 55.0, 2.0])
+        for e in range(3)
+    ] + [
+        {
+            "policy": "random",
+            "train_seed": None,
+            "cell": "c",
+            "episode": e,
+            **{m: 0.0 for m in study.metrics},
+        }
+        | {metric: 3.0}
+        for e in range(3)
+    ]
+    got = {r["seed"]: r["failed"] for r in seed_rows(exp, study, pd.DataFrame(rows))}
+    assert got[0] == "" and got[1] == "" and "no better than random" in got[2]
 
 
 # ----------------------------------------------------------------------------------- running

@@ -76,18 +76,70 @@ def test_holm_matches_hand_computation_and_statsmodels():
         stats.holm({"a": 1.5})
 
 
-def test_iqm_and_stratified_bootstrap():
+def test_iqm_and_rliable_intervals_resample_runs():
     assert stats.iqm([1, 2, 3, 4, 5, 6, 7, 8]) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
-    # Constant tasks: every replicate is the same, so the interval collapses onto the IQM.
-    r = stats.iqm_bootstrap_ci({"a": [5, 5, 5, 5], "b": [5, 5]}, reps=200)
-    assert r["iqm"] == r["ci_low"] == r["ci_high"] == 5.0
+    # Constant runs: every replicate is the same, so the interval collapses onto the IQM.
+    r = stats.interval_estimates({"a": [5, 5, 5, 5]}, reps=200)["a"]
+    assert r["estimate"] == r["ci_low"] == r["ci_high"] == 5.0 and r["runs"] == 4
     scores = {"small": np.arange(10.0), "large": np.arange(10.0) + 20}
-    r1 = stats.iqm_bootstrap_ci(scores, reps=500, seed=3)
-    r2 = stats.iqm_bootstrap_ci(scores, reps=500, seed=3)
+    r1 = stats.interval_estimates(scores, reps=500, seed=3)
+    r2 = stats.interval_estimates(scores, reps=500, seed=3)
     assert r1 == r2  # seeded
-    assert r1["ci_low"] <= r1["iqm"] <= r1["ci_high"] and r1["ci_high"] - r1["ci_low"] > 0
+    s = r1["small"]
+    assert s["estimate"] == pytest.approx(stats.iqm(np.arange(10.0)))
+    assert s["ci_low"] <= s["estimate"] <= s["ci_high"] and s["ci_high"] > s["ci_low"]
+    assert r1["large"]["ci_low"] > s["ci_high"]
+    # The foraging report's seeds (115, 95, 0): the run-level interval reaches the collapsed seed,
+    # which the old episode-level bootstrap hid (it gave [76.7, 83.8]).
+    seeds = stats.interval_estimates({"mappo": [115.0, 95.0, 0.0]}, reps=1000)["mappo"]
+    assert seeds["ci_low"] == 0.0 and seeds["ci_high"] == 115.0
+    assert stats.interval_estimates({"m": [1, 2, 3]}, aggregate="mean", reps=10)["m"][
+        "estimate"
+    ] == pytest.approx(2.0)
     with pytest.raises(ValueError, match=r"'confidence' = 1\.5"):
-        stats.iqm_bootstrap_ci(scores, confidence=1.5)
+        stats.interval_estimates(scores, confidence=1.5)
+    with pytest.raises(ValueError, match="'aggregate' = 'max'"):
+        stats.interval_estimates(scores, aggregate="max")
+
+
+def test_probability_of_improvement_and_profiles():
+    r = stats.probability_of_improvement([3.0, 4.0, 5.0], [0.0, 1.0, 2.0], reps=200)
+    assert r["p_improve"] == 1.0 and r["runs_x"] == 3
+    half = stats.probability_of_improvement([1.0, 2.0], [1.0, 2.0], reps=200)
+    assert half["p_improve"] == pytest.approx(0.5)  # ties count half
+    assert half["ci_low"] <= 0.5 <= half["ci_high"]
+    prof = stats.performance_profiles({"a": [1.0, 2.0, 3.0, 4.0]}, [0.5, 2.5, 5.0], reps=100)
+    np.testing.assert_allclose(prof["a"]["profile"], [1.0, 0.5, 0.0])
+
+
+def test_mixed_model_nests_episodes_in_seeds():
+    rng = np.random.default_rng(0)
+    seeds = np.repeat(np.arange(12), 30)
+    level = np.where(seeds < 6, "base", "new")
+    seed_effect = np.repeat(rng.normal(0, 0.2, 12), 30)
+    y = 2.0 * (level == "new") + seed_effect + rng.normal(0, 1, seeds.size)
+    r = stats.mixed_model(y, list(level), list(seeds), "base")
+    assert r["effects"]["new"]["coef"] == pytest.approx(2.0, abs=0.4)
+    assert r["effects"]["new"]["p"] < 1e-6 and r["groups"] == 12 and r["converged"]
+    # Seeds that differ a lot and no effect: the model's standard error is the seeds' (about
+    # sqrt(30) times the episodes'), so 30 episodes per seed do not make noise "significant".
+    big = np.repeat(rng.normal(0, 5, 12), 30) + rng.normal(0, 0.1, seeds.size)
+    loose = stats.mixed_model(big, list(level), list(seeds), "base")
+    naive = stats.welch_t(big[level == "new"], big[level == "base"])
+    assert naive["p"] < 1e-6  # the episode-level test is fooled
+    assert loose["effects"]["new"]["se"] > 4 * abs(naive["mean_diff"] / naive["t"])
+    assert loose["effects"]["new"]["p"] > 0.05
+    with pytest.raises(ValueError, match="reference 'x'"):
+        stats.mixed_model(y, list(level), list(seeds), "x")
+
+
+def test_power_and_smallest_attainable_p():
+    assert stats.power_two_sample(3, 3, 0.05) < 0.2  # three seeds a side: no power
+    assert stats.power_two_sample(30, 30, 0.05) > 0.8
+    assert stats.power_two_sample(1, 20, 0.05) == 0.0
+    assert stats.min_p_wilcoxon(5) == pytest.approx(0.0625)  # five seeds can never reach 0.05
+    assert stats.min_p_wilcoxon(6) == pytest.approx(0.03125)
+    assert stats.min_p_spearman(4) == pytest.approx(2 / 24)
 
 
 def test_two_way_anova_of_a_constant_response_is_nan_not_noise() -> None:

@@ -39,13 +39,16 @@ class TrainingReport:
     ``stability_metric``: a key whose series gets the training-stability figures of
     :mod:`stigmax.experiments.stability` (None: no stability table), drops counted at
     ``drop_threshold``; ``threshold_metric``: a key whose series is searched for the first point at
-    or above each training's ``threshold`` (the env steps to reach it; None: no such table).
+    or above each training's ``threshold`` (the env steps to reach it; None: no such table);
+    ``lower_is_better``: metrics where less is better (a leader error, a time), so the per-seed
+    table knows which way "failed to learn" points.
     """
 
     eval_metric: str = "eval/return"
     stability_metric: str | None = None
     drop_threshold: float = 0.1
     threshold_metric: str | None = None
+    lower_is_better: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)

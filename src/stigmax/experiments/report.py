@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from stigmax.experiments import figures as F
-from stigmax.experiments.analysis import WHY, run_analysis, select, verdict
+from stigmax.experiments.analysis import WHY, count_text, run_analysis, select, tally, verdict
 from stigmax.experiments.spec import Experiment, Study, Training, level_label
 
 REPORT_FILE = "report.md"
@@ -44,6 +44,71 @@ def _means_table(frame: Any, study: Study) -> list[str]:
             cells.append(f"{_fmt(s['mean'])} [{_fmt(s['ci95_low'])}, {_fmt(s['ci95_high'])}]")
         lines.append("| " + " | ".join([*map(str, combo), str(len(part)), *cells]) + " |")
     return lines
+
+
+RANDOM_POLICY = "random"
+"""The scripted level a trained seed must beat not to be flagged as having failed to learn."""
+
+
+def seed_rows(exp: Experiment, study: Study, frame: Any) -> list[dict[str, Any]]:
+    """One row per trained policy and training seed of a study: its episodes, its mean of each
+    study metric over the study's cells, and whether it failed to learn.
+
+    A seed *failed to learn* when, on the study's first metric, it does no better than the random
+    policy over the same cells (where the study evaluates one), or when it lies more than three
+    scaled MADs on the bad side of its training's median seed (an outlying seed, e.g. a swarm that
+    collapsed to standing still while the others learned).
+    """
+    if "train_seed" not in frame.columns or "policy" not in frame.columns:
+        return []
+    metric = study.metrics[0]
+    sign = -1.0 if metric in exp.training_report.lower_is_better else 1.0
+    trained = frame[frame["train_seed"].notna()]
+    random_rows = frame[(frame["policy"] == RANDOM_POLICY) & frame["train_seed"].isna()]
+    rows: list[dict[str, Any]] = []
+    for policy, part in trained.groupby("policy", sort=False):
+        per_seed = part.groupby("train_seed", sort=True)
+        goods = per_seed[metric].mean() * sign
+        centre = float(goods.median())
+        mad = 1.4826 * float(np.median(np.abs(goods - centre)))
+        for seed, g in per_seed:
+            row: dict[str, Any] = {"policy": policy, "seed": int(seed), "episodes": len(g)}
+            row |= {m: float(np.nanmean(g[m].to_numpy(np.float64))) for m in study.metrics}
+            reasons = []
+            if len(random_rows):
+                cells = random_rows[random_rows["cell"].isin(g["cell"])] if "cell" in g else []
+                if len(cells):
+                    rand = float(np.nanmean(cells[metric].to_numpy(np.float64)))
+                    row["random"] = rand
+                    if sign * row[metric] <= sign * rand:
+                        reasons.append(f"no better than random ({_fmt(rand)})")
+            if len(goods) >= 3 and sign * row[metric] < centre - 3 * max(mad, 1e-12):
+                reasons.append(f"an outlier below the median seed ({_fmt(sign * centre)})")
+            row["failed"] = "; ".join(reasons)
+            rows.append(row)
+    return rows
+
+
+def _seed_lines(exp: Experiment, study: Study, rows: list[dict[str, Any]]) -> list[str]:
+    if not rows:
+        return []
+    metrics = list(study.metrics)
+    lines = [
+        "Per training seed (the unit of every test on a trained policy; "
+        f"means over the study's episodes; first metric `{metrics[0]}`"
+        + (", lower is better" if metrics[0] in exp.training_report.lower_is_better else "")
+        + "):",
+        "",
+        "| policy | seed | episodes | "
+        + " | ".join(map(F._pretty, metrics))
+        + " | failed to learn |",
+        "|---|---:|---:|" + "---:|" * len(metrics) + "---|",
+    ]
+    for r in rows:
+        cells = " | ".join(_fmt(r[m]) for m in metrics)
+        flag = f"**yes**: {r['failed']}" if r["failed"] else "no"
+        lines.append(f"| {r['policy']} | {r['seed']} | {r['episodes']} | {cells} | {flag} |")
+    return [*lines, ""]
 
 
 def _design(exp: Experiment, study: Study, frame: Any) -> str:
@@ -258,6 +323,13 @@ def _threshold_lines(exp: Experiment, rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _short_count(checks: Sequence[dict[str, Any]]) -> str:
+    """``2/4`` or ``2/4, 1 inconclusive``: the summary table's count of a study's checks."""
+    t = tally(checks)
+    extra = f", {t['inconclusive']} inconclusive" if t["inconclusive"] else ""
+    return f"{t['passed']}/{len(checks)}{extra}"
+
+
 def write_report(exp: Experiment, root: Path, table: Any) -> Path:
     """Runs every study's analyses and figures; writes ``analysis.json`` and ``report.md``."""
     from stigmax.fileio import atomic_write_text
@@ -280,6 +352,8 @@ def write_report(exp: Experiment, root: Path, table: Any) -> Path:
             continue
         sec += [f"**Design.** {_design(exp, study, frame)}", ""]
         sec += [*_means_table(frame, study), ""]
+        seeds = seed_rows(exp, study, frame)
+        sec += _seed_lines(exp, study, seeds)
         results, checks, sensitivity = [], [], []
         for spec in study.analyses:
             try:
@@ -298,7 +372,9 @@ def write_report(exp: Experiment, root: Path, table: Any) -> Path:
             sec.append(f"{head}: {r['summary'] or r.get('error', '')}")
             sec.append(f"  - why: {spec.get('why', WHY[spec['test']])}")
             for c in r["checks"]:
-                sec.append(f"  - {'✔' if c['passed'] else '✘'} {c['claim']}")
+                mark = {"passed": "✔", "failed": "✘", "inconclusive": "?"}[c.get("status", "")]
+                why = f" (inconclusive: {c['why']})" if c.get("status") == "inconclusive" else ""
+                sec.append(f"  - {mark} {c['claim']}{why}")
         sec.append("")
         for i, fig in enumerate(study.figures):
             try:
@@ -307,32 +383,27 @@ def write_report(exp: Experiment, root: Path, table: Any) -> Path:
             except (ValueError, KeyError) as err:
                 sec += [f"_Figure {i} ({fig['kind']}) failed: {err}_", ""]
         v = verdict(checks)
-        passed = sum(bool(c["passed"]) for c in checks)
-        sec += [
-            f"**Verdict: {v}**" + (f" ({passed} of {len(checks)} checks held)." if checks else "."),
-            "",
-        ]
+        sec += [f"**Verdict: {v}**" + (f" ({count_text(checks)})." if checks else "."), ""]
         if sensitivity:
-            held = sum(bool(c["passed"]) for c in sensitivity)
             reason = next(a["sensitivity"] for a in study.analyses if a.get("sensitivity"))
             sec += [
                 f"Sensitivity analysis ({reason}): {verdict(sensitivity)} "
-                f"({held} of {len(sensitivity)} checks held); the verdict above does not count it.",
+                f"({count_text(sensitivity)}); the verdict above does not count it.",
                 "",
             ]
         if study.notes:
             sec += [study.notes, ""]
         sections += sec
         all_results[study.name] = {
+            "seeds": seeds,
             "verdict": v,
             "sensitivity_verdict": verdict(sensitivity) if sensitivity else None,
             "analyses": results,
         }
         extra = "—"
         if sensitivity:
-            held = sum(bool(c["passed"]) for c in sensitivity)
-            extra = f"{verdict(sensitivity)} ({held}/{len(sensitivity)})"
-        summary_rows.append(f"| {study.title} | {v} ({passed}/{len(checks)}) | {extra} |")
+            extra = f"{verdict(sensitivity)} ({_short_count(sensitivity)})"
+        summary_rows.append(f"| {study.title} | {v} ({_short_count(checks)}) | {extra} |")
 
     head = [f"# Experiment `{exp.name}`" + (" (quick)" if exp.quick else ""), ""]
     if exp.description:

@@ -53,6 +53,7 @@ __all__ = [  # the design's types are re-exported: ``spec`` is where users look 
 TOP_KEYS = ("name", "description", "source", "env", "env_config", "seed", "episodes", "alpha")
 TOP_KEYS += ("training", "controllers", "training_report", "quick", "studies")
 TRAINING_REPORT_KEYS = ("eval_metric", "stability_metric", "drop_threshold", "threshold_metric")
+TRAINING_REPORT_KEYS += ("lower_is_better",)
 TRAINING_KEYS = (
     "config",
     "set",
@@ -335,11 +336,17 @@ def _training_report(raw: Mapping[str, Any], default_metric: str) -> TrainingRep
         )
     stability = tr.get("stability_metric")
     threshold_metric = tr.get("threshold_metric")
+    lower = tr.get("lower_is_better") or []
+    if not isinstance(lower, list) or not all(isinstance(m, str) for m in lower):
+        raise ValueError(
+            f"training_report.lower_is_better = {lower!r}; allowed: a list of metric names"
+        )
     return TrainingReport(
         str(tr.get("eval_metric", f"eval/{default_metric}")),
         None if stability is None else str(stability),
         threshold,
         None if threshold_metric is None else str(threshold_metric),
+        tuple(lower),
     )
 
 
@@ -474,13 +481,13 @@ def _check_analysis(a: Any, where: str, factors: set[str]) -> dict[str, Any]:
             )
     if test == "anova2" and len(a.get("factors") or []) != 2:
         raise ValueError(f"{where}: anova2 needs 'factors' with exactly two names")
-    if test in ("anova1", "welch", "wilcoxon", "iqm") and "factor" not in a:
+    if test in ("anova1", "welch", "mixedlm", "wilcoxon", "iqm") and "factor" not in a:
         raise ValueError(f"{where}: {test} needs 'factor'")
     if test == "spearman" and "x" not in a:
         raise ValueError(f"{where}: spearman needs 'x' (the numeric factor)")
-    if test == "welch" and "reference" not in a:
+    if test in ("welch", "mixedlm") and "reference" not in a:
         raise ValueError(
-            f"{where}: welch needs 'reference' (the level every other is compared with)"
+            f"{where}: {test} needs 'reference' (the level every other is compared with)"
         )
     if test == "wilcoxon" and not ("a" in a and "b" in a):
         raise ValueError(f"{where}: wilcoxon needs levels 'a' and 'b' (tested: a - b)")

@@ -10,8 +10,14 @@ dicts of Python floats, ready for JSON and tables.
 * :func:`wilcoxon_signed_rank` — paired samples (matched episodes), with the mean difference.
 * :func:`spearman` — monotone association (e.g. swarm size vs food delivered).
 * :func:`holm` — Holm–Bonferroni adjustment of a family of p-values.
-* :func:`iqm` / :func:`iqm_bootstrap_ci` — interquartile mean across seeds, with a stratified
-  bootstrap confidence interval (resampling runs within each task, as in Agarwal et al., 2021).
+* :func:`iqm` — interquartile mean (scipy's 25 % trimmed mean).
+* :func:`interval_estimates`, :func:`probability_of_improvement`, :func:`performance_profiles` —
+  rliable (Agarwal et al., 2021): aggregates over *runs* (training seeds) with stratified-bootstrap
+  confidence intervals, P(X > Y), and score distributions.
+* :func:`mixed_model` — episode-level data with the training seed as a random intercept
+  (statsmodels MixedLM), so episodes are nested in seeds rather than counted as independent.
+* :func:`power_two_sample`, :func:`min_p_wilcoxon`, :func:`min_p_spearman` — whether a test with
+  this many units could have rejected at all (a claim it could not test is inconclusive).
 """
 
 from __future__ import annotations
@@ -189,32 +195,220 @@ def iqm(values: ArrayLike) -> float:
     return float(stats.trim_mean(_clean(values, "values"), 0.25))
 
 
-def iqm_bootstrap_ci(
-    scores: Mapping[str, ArrayLike],
-    *,
-    reps: int = 2000,
-    confidence: float = 0.95,
-    seed: int = 0,
-) -> dict[str, float]:
-    """IQM of all runs with a stratified bootstrap confidence interval.
+def _runs(values: ArrayLike, name: str) -> np.ndarray:
+    """Scores as rliable's ``(runs, tasks)`` matrix: a 1-D array is one task."""
+    arr = np.asarray(values, np.float64)
+    arr = arr.reshape(-1, 1) if arr.ndim <= 1 else arr
+    if arr.ndim != 2 or arr.shape[0] == 0:
+        raise ValueError(f"'{name}': scores must be (runs,) or (runs, tasks), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"'{name}' holds non-finite values; drop or impute them first")
+    return arr
 
-    ``scores`` maps each task (or condition) to its per-run scores (e.g. one per training seed). Each
-    bootstrap replicate resamples runs with replacement *within* every task, pools them and takes the
-    IQM; the interval is the percentile interval of the replicates.
-    """
+
+class _Rliable(warnings.catch_warnings):
+    """Around a call into rliable: its stratified bootstrap draws run indices from NumPy's *global*
+    generator (``np.random.choice``, whatever ``random_state`` says), so the global state is seeded
+    for the call and put back after it; and arch 7's warning that ``random_state`` is deprecated
+    (given once per call) is silenced."""
+
+    def __init__(self, seed: int) -> None:
+        super().__init__()
+        self._seed = seed
+
+    def __enter__(self) -> None:
+        super().__enter__()
+        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+        self._state = np.random.get_state()  # noqa: NPY002 - rliable draws from it
+        np.random.seed(self._seed)  # noqa: NPY002
+
+    def __exit__(self, *exc: object) -> None:
+        np.random.set_state(self._state)  # noqa: NPY002
+        super().__exit__(*exc)
+
+
+def _check_ci(reps: int, confidence: float) -> None:
     if not 0 < confidence < 1:
         raise ValueError(f"'confidence' = {confidence} must lie strictly between 0 and 1")
     if reps < 1:
         raise ValueError(f"'reps' = {reps} must be >= 1")
-    tasks = {k: _clean(v, k) for k, v in scores.items()}
-    if not tasks:
-        raise ValueError("iqm_bootstrap_ci needs at least one task")
-    rng = np.random.default_rng(seed)
-    point = iqm(np.concatenate(list(tasks.values())))
-    reps_iqm = np.empty(reps)
-    for r in range(reps):
-        pooled = [v[rng.integers(0, v.size, v.size)] for v in tasks.values()]
-        reps_iqm[r] = stats.trim_mean(np.concatenate(pooled), 0.25)
-    alpha = (1 - confidence) / 2
-    low, high = np.quantile(reps_iqm, [alpha, 1 - alpha])
-    return {"iqm": point, "ci_low": float(low), "ci_high": float(high), "reps": float(reps)}
+
+
+AGGREGATES = ("iqm", "mean", "median")
+"""What :func:`interval_estimates` may aggregate (rliable's ``aggregate_*`` functions)."""
+
+
+def interval_estimates(
+    scores: Mapping[str, ArrayLike],
+    *,
+    aggregate: str = "iqm",
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """An aggregate of each condition's runs with rliable's stratified-bootstrap CI.
+
+    ``scores`` maps each condition to its runs' scores, ``(runs,)`` or ``(runs, tasks)``: one row per
+    training seed (a seed's mean over its evaluation episodes), never one per episode, so the
+    interval shows the seed-to-seed spread. Each bootstrap replicate resamples runs with replacement
+    within every task (percentile interval).
+
+    Returns:
+        ``{condition: {"estimate", "ci_low", "ci_high", "runs"}}``.
+    """
+    from rliable import library as rly
+    from rliable import metrics
+
+    _check_ci(reps, confidence)
+    if aggregate not in AGGREGATES:
+        raise ValueError(f"'aggregate' = {aggregate!r}; allowed: {', '.join(AGGREGATES)}")
+    if not scores:
+        raise ValueError("interval_estimates needs at least one condition")
+    func = getattr(metrics, f"aggregate_{aggregate}")
+    matrices = {k: _runs(v, k) for k, v in scores.items()}
+    with _Rliable(seed):
+        point, interval = rly.get_interval_estimates(
+            matrices,
+            lambda m: np.array([func(m)]),
+            reps=reps,
+            confidence_interval_size=confidence,
+            random_state=np.random.RandomState(seed),
+        )
+    return {
+        k: {
+            "estimate": float(point[k][0]),
+            "ci_low": float(interval[k][0, 0]),
+            "ci_high": float(interval[k][1, 0]),
+            "runs": float(matrices[k].shape[0]),
+        }
+        for k in matrices
+    }
+
+
+def probability_of_improvement(
+    x: ArrayLike, y: ArrayLike, *, reps: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> dict[str, float]:
+    """P(X > Y): the chance that a random run of ``x`` beats a random run of ``y`` on a task (ties
+    count half; Mann-Whitney's U / (n·m), averaged over tasks), with rliable's stratified-bootstrap
+    CI. Runs are training seeds (or, for a scripted policy, episodes)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    _check_ci(reps, confidence)
+    a, b = _runs(x, "x"), _runs(y, "y")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"probability_of_improvement: {a.shape[1]} tasks in x, {b.shape[1]} in y")
+    with _Rliable(seed):
+        point, interval = rly.get_interval_estimates(
+            {"x,y": (a, b)},
+            metrics.probability_of_improvement,
+            reps=reps,
+            confidence_interval_size=confidence,
+            random_state=np.random.RandomState(seed),
+        )
+    return {
+        "p_improve": float(np.asarray(point["x,y"]).reshape(-1)[0]),
+        "ci_low": float(np.asarray(interval["x,y"]).reshape(-1)[0]),
+        "ci_high": float(np.asarray(interval["x,y"]).reshape(-1)[-1]),
+        "runs_x": float(a.shape[0]),
+        "runs_y": float(b.shape[0]),
+    }
+
+
+def performance_profiles(
+    scores: Mapping[str, ArrayLike],
+    taus: ArrayLike,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, dict[str, np.ndarray]]:
+    """Score distributions (rliable): for each condition and threshold τ, the fraction of runs
+    scoring above τ, with a stratified-bootstrap band. Returns ``{condition: {"profile", "low",
+    "high"}}``, arrays over ``taus``."""
+    from rliable import library as rly
+
+    _check_ci(reps, confidence)
+    matrices = {k: _runs(v, k) for k, v in scores.items()}
+    grid = np.asarray(taus, np.float64).reshape(-1)
+    with _Rliable(seed):
+        profiles, cis = rly.create_performance_profile(
+            matrices, grid, reps=reps, confidence_interval_size=confidence
+        )
+    return {
+        k: {"profile": np.asarray(profiles[k]), "low": cis[k][0], "high": cis[k][1]}
+        for k in matrices
+    }
+
+
+def mixed_model(
+    values: ArrayLike, levels: Sequence[Any], groups: Sequence[Any], reference: str
+) -> dict[str, Any]:
+    """Episode-level values with a fixed effect per level and a random intercept per group (the
+    training seed): ``y ~ C(level, Treatment(reference)) + (1 | seed)``, statsmodels MixedLM (REML).
+
+    Returns:
+        ``{"effects": {level: {"coef", "se", "z", "p"}}, "group_var", "residual_var", "groups",
+        "observations", "converged"}``; each level's coefficient is its difference from ``reference``.
+    """
+    import pandas as pd
+    import statsmodels.formula.api as smf
+
+    y = _clean(values, "values")
+    if not (len(levels) == len(groups) == y.size):
+        raise ValueError(
+            f"mixed model: {y.size} values, {len(levels)} levels, {len(groups)} groups"
+        )
+    labels = [str(v) for v in levels]
+    ref = str(reference)
+    if ref not in labels:
+        raise ValueError(f"mixed model: reference {ref!r} is not a level ({sorted(set(labels))})")
+    if len(set(labels)) < 2:
+        raise ValueError("mixed model: needs at least 2 levels")
+    frame = pd.DataFrame({"y": y, "level": labels, "g": [str(g) for g in groups]})
+    with warnings.catch_warnings():
+        # Few groups or a variance on the boundary (0) warn; the result says whether it converged.
+        warnings.filterwarnings("ignore")
+        formula = f"y ~ C(level, Treatment(reference={ref!r}))"
+        fit = smf.mixedlm(formula, frame, groups=frame["g"]).fit(reml=True)
+    effects = {}
+    for name in fit.params.index:
+        if "[T." not in name:
+            continue
+        level = name.split("[T.", 1)[1].rstrip("]")
+        effects[level] = {
+            "coef": float(fit.params[name]),
+            "se": float(fit.bse[name]),
+            "z": float(fit.tvalues[name]),
+            "p": float(fit.pvalues[name]),
+        }
+    return {
+        "effects": effects,
+        "group_var": float(np.asarray(fit.cov_re).reshape(-1)[0]),
+        "residual_var": float(fit.scale),
+        "groups": float(frame["g"].nunique()),
+        "observations": float(y.size),
+        "converged": bool(fit.converged),
+    }
+
+
+def power_two_sample(n_a: int, n_b: int, alpha: float, effect: float = 0.8) -> float:
+    """Power of a two-sided two-sample t-test with ``n_a`` and ``n_b`` units to detect a
+    standardised difference ``effect`` (Cohen's d; 0.8 is "large"); 0 when a group has < 2 units."""
+    from statsmodels.stats.power import TTestIndPower
+
+    if min(n_a, n_b) < 2:
+        return 0.0
+    return float(TTestIndPower().power(effect, nobs1=n_a, ratio=n_b / n_a, alpha=alpha))
+
+
+def min_p_wilcoxon(n: int) -> float:
+    """The smallest two-sided p the exact signed-rank test can give with ``n`` non-zero pairs."""
+    return 1.0 if n < 1 else min(1.0, 2.0 / 2.0**n)
+
+
+def min_p_spearman(n: int) -> float:
+    """The smallest two-sided p of an exact rank correlation over ``n`` distinct points."""
+    import math
+
+    return 1.0 if n < 3 else min(1.0, 2.0 / math.factorial(n))
