@@ -361,3 +361,30 @@ def test_resend_settings_are_validated() -> None:
         with pytest.raises(ValueError, match="allowed") as e:
             RobotClient("ws://127.0.0.1:1/robot", "r1", "t1", **kwargs)
         assert needle in str(e.value)
+
+
+def test_an_on_demand_patch_counts_the_others_at_the_last_tick_not_itself(tmp_path: Path) -> None:
+    """Between ticks (a clock standing still) a patch_request is answered from the last tick's
+    positions: the other robot 0.6 m away is its neighbour, its own row is not."""
+    clock = FakeClock()
+    cfg = config(tmp_path, neighbour_radius=1.0)
+
+    async def body() -> None:
+        async with MissionControl(cfg, clock=clock) as mc:
+            a = RobotClient(mc.url, "r1", "t1")
+            b = RobotClient(mc.url, "r2", "t2")
+            await a.connect()
+            await b.connect()
+            assert await a.send_telemetry(4.0, 4.0, 0.0)
+            assert await b.send_telemetry(4.6, 4.0, 0.0)
+            await _until(lambda: len(mc._registry.located()) == 2)
+            clock.advance(1.0 / cfg.tick_hz)
+            await mc.wait_ticks(1)  # this tick's positions: both robots
+            a.latest_patch = None
+            assert await a.request_patch()
+            patch = await a.wait_patch()
+            assert patch.neighbours == 1 and patch.nearest == pytest.approx(0.6, abs=1e-9)
+            await a.close()
+            await b.close()
+
+    run(body())

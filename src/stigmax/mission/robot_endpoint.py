@@ -81,6 +81,7 @@ class RobotEndpoint:
             np.zeros(0, dtype=object),
             np.zeros((0, 2)),
         )
+        self._tick_rows: dict[str, int] = {}  # robot id -> its row in _tick_positions
         self._hello_bucket = RateLimiter(config.hello_rate_hz, config.hello_burst, clock)
         self.pending_hellos = 0
         """Robot connections between their upgrade and the end of their hello, right now."""
@@ -332,7 +333,9 @@ class RobotEndpoint:
         neighbours: tuple[int, float | None] = (0, None)
         if len(ids):
             d = np.hypot(xy[:, 0] - me.x, xy[:, 1] - me.y)
-            d[ids == session.robot_id] = np.inf
+            row = self._tick_rows.get(session.robot_id)
+            if row is not None:  # itself (a dict lookup, not a compare of every id)
+                d[row] = np.inf
             neighbours = neighbour_summary(d, self.config.neighbour_radius)
         return encode(self._field.patch(me.x, me.y, *neighbours))
 
@@ -341,6 +344,7 @@ class RobotEndpoint:
         located = self._registry.located()
         xy = np.array([(p.x, p.y) for _, p in located], np.float64).reshape(-1, 2)
         self._tick_positions = (np.array([s.robot_id for s, _ in located], dtype=object), xy)
+        self._tick_rows = {s.robot_id: i for i, (s, _) in enumerate(located)}
         if not located:
             return
         dist = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
