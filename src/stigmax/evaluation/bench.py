@@ -353,6 +353,8 @@ SUITE: tuple[SuiteConfig, ...] = (
     SuiteConfig("urban-v0", 20, 64, max_chunk=200),
     SuiteConfig("search-track-v0", 4, 64, dict(SEARCH_TRACK_DOC), max_chunk=32),
     SuiteConfig("search-track-v0", 16, 64, dict(SEARCH_TRACK_DOC), max_chunk=16),
+    SuiteConfig("mpe-simple-spread-v0", 3, 64),
+    SuiteConfig("mpe-simple-spread-v0", 3, 1024),
 )
 
 # --quick: one small configuration per scenario, to check the pass end to end.
@@ -362,6 +364,7 @@ QUICK_SUITE: tuple[SuiteConfig, ...] = (
     SuiteConfig("boxes-v0", 8, 64, max_chunk=100),
     SuiteConfig("urban-v0", 20, 8, max_chunk=50),
     SuiteConfig("search-track-v0", 4, 8, dict(SEARCH_TRACK_DOC), max_chunk=8),
+    SuiteConfig("mpe-simple-spread-v0", 3, 64, max_chunk=100),
 )
 
 # The bare kernel runs beside foraging-v0 at these sizes (its ``--variant full``).
