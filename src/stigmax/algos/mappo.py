@@ -122,6 +122,7 @@ UPDATE_METRICS = (
     "grad_norm_critic",
     "value_mean",
     "advantage_std",
+    "ent_coef",
     "explained_variance",
     "reward_mean",
     "alive_share",
@@ -244,6 +245,17 @@ class MAPPO:
             return lr
         steps = self.num_updates * self.config.epochs * self.config.num_minibatches
         return optax.linear_schedule(lr, 0.0, max(steps, 1))
+
+    def ent_coef_at(self, update: Array) -> Array | float:
+        """The entropy coefficient of update ``update`` (0-based) under ``ent_schedule``."""
+        cfg = self.config
+        if cfg.ent_schedule == "constant":
+            return cfg.ent_coef
+        span = cfg.ent_anneal_fraction * self.num_updates
+        if span <= 0:
+            return jnp.float32(cfg.ent_coef_final)
+        frac = jnp.clip(update.astype(jnp.float32) / span, 0.0, 1.0)
+        return cfg.ent_coef + (cfg.ent_coef_final - cfg.ent_coef) * frac
 
     def _metric_names(self) -> tuple[str, ...]:
         key = jax.random.PRNGKey(0)
@@ -432,6 +444,7 @@ class MAPPO:
         critic_params: PyTree,
         batch: dict[str, Array],
         stats: RunningMoments,
+        ent_coef: Array | float | None = None,
     ) -> tuple[Array, LossInfo]:
         cfg = self.config
         _, dist = self.actor.apply(actor_params, batch["actor_h0"], batch["obs"], batch["reset"])
@@ -453,7 +466,7 @@ class MAPPO:
             clip_eps=cfg.clip_eps,
             value_clip=cfg.value_clip,
             huber_delta=cfg.huber_delta,
-            ent_coef=cfg.ent_coef,
+            ent_coef=cfg.ent_coef if ent_coef is None else ent_coef,
             vf_coef=cfg.vf_coef,
             kl_coef=cfg.kl_coef,
         )
@@ -490,6 +503,8 @@ class MAPPO:
         num_chunks = chunks["actor_h0"].shape[0]
         mb_size = num_chunks // cfg.num_minibatches
         grad_fn = jax.value_and_grad(self._loss, argnums=(0, 1), has_aux=True)
+        # A constant coefficient stays a compile-time constant (the same program as before schedules).
+        ent_coef = None if cfg.ent_schedule == "constant" else self.ent_coef_at(ts.update)
 
         def minibatch(carry: tuple, idx: Array) -> tuple[tuple, tuple]:
             actor_params, critic_params, actor_opt, critic_opt = carry
@@ -497,7 +512,9 @@ class MAPPO:
                 k: (jnp.take(v, idx, axis=0) if k.endswith("_h0") else jnp.take(v, idx, axis=1))
                 for k, v in chunks.items()
             }
-            (_, info), (g_actor, g_critic) = grad_fn(actor_params, critic_params, batch, stats)
+            (_, info), (g_actor, g_critic) = grad_fn(
+                actor_params, critic_params, batch, stats, ent_coef
+            )
             up_a, actor_opt = self.actor_tx.update(g_actor, actor_opt, actor_params)
             up_c, critic_opt = self.critic_tx.update(g_critic, critic_opt, critic_params)
             actor_params = optax.apply_updates(actor_params, up_a)
@@ -534,6 +551,7 @@ class MAPPO:
                     jnp.square(advantages - masked_mean(advantages, traj.alive)), traj.alive
                 )
             ),
+            "ent_coef": jnp.asarray(cfg.ent_coef if ent_coef is None else ent_coef, jnp.float32),
             "explained_variance": explained_variance(
                 self._raw_value(ts.value_stats, traj.value), returns, traj.alive
             ),

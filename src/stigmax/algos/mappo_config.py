@@ -56,6 +56,22 @@ class MAPPOConfig:
         doc="Entropy bonus coefficient. For Box actions the (differential) entropy is "
         "sum(log_std) + const, so the bonus pushes every log-std up by the same force; 0 is common.",
     )
+    ent_schedule: str = P.param(
+        "constant",
+        choices=("constant", "linear"),
+        doc="constant = ent_coef throughout; linear = from ent_coef down (or up) to ent_coef_final "
+        "over the first ent_anneal_fraction of the updates, then ent_coef_final.",
+    )
+    ent_coef_final: float = P.param(
+        0.0, lo=0.0, hi=10.0, doc="ent_schedule=linear only: the entropy coefficient it ends at."
+    )
+    ent_anneal_fraction: float = P.param(
+        1.0,
+        lo=0.0,
+        hi=1.0,
+        doc="ent_schedule=linear only: the share of the updates over which ent_coef moves to "
+        "ent_coef_final (0 = ent_coef_final from the start).",
+    )
     vf_coef: float = P.param(1.0, lo=0.0, hi=100.0, doc="Value loss coefficient.")
     kl_coef: float = P.param(
         0.0,

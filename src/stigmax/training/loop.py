@@ -122,6 +122,21 @@ def make_policy_evaluator(setup: Setup, episodes: int, deterministic: bool) -> A
     return evaluate
 
 
+def _logged_evals(path: Path, key: str) -> list[float]:
+    """The ``key`` values of the evaluations already in a run's ``metrics.jsonl``."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if key in rec:
+            out.append(float(rec[key]))
+    return out
+
+
 def _check_no_resume_overrides(overrides: Mapping[str, Any]) -> None:
     bad = [k for k in overrides if not k.startswith("run.progress")]
     if bad:
@@ -191,6 +206,7 @@ def train(
     """
     from stigmax.training.checkpoint import Checkpointer
     from stigmax.training.runlog import MetricsLog, Progress, TensorBoardLog, check_finite
+    from stigmax.training.seeds import collapsed
 
     entry, run_dir = _open_run(config, overrides, out, resume)
     setup = entry.setup
@@ -217,6 +233,9 @@ def train(
         log = MetricsLog(run_dir / "metrics.jsonl")
         if start is not None:
             log.truncate_after(start)
+        # The lead metric of every evaluation so far (a resumed run reads the earlier ones back):
+        # the collapse guard flags a run whose latest evaluation does nothing at all.
+        evals = _logged_evals(run_dir / "metrics.jsonl", f"eval/{lead}")
         with (
             log,
             TensorBoardLog(run_dir / "tb") as tb,
@@ -272,6 +291,8 @@ def train(
                         evaluate(ts.actor_params, jax.random.PRNGKey(rc.seed + 1))
                     )
                     record.update({f"eval/{k}": float(np.mean(v)) for k, v in scores.items()})
+                    evals.append(record.get(f"eval/{lead}", float("nan")))
+                    record["collapsed"] = collapsed(evals)
                 log.write(record)
                 tb.scalars(done, {k: v for k, v in record.items() if k != "update"})
                 bar.update(
