@@ -312,6 +312,18 @@ def test_mixedlm_and_paired_seeds_and_iqm_over_runs() -> None:
     assert "over 6 seeds" in iqm["summary"]
 
 
+def test_profiles_figure_counts_seeds_and_needs_a_factor(tmp_path: Path) -> None:
+    from stigmax.experiments.figures import profiles
+
+    frame = pd.concat([trained_frame({"mappo": [5.0, 6.0, 0.0]}), frame_of({"rules": [4.0, 5.0]})])
+    out = profiles(frame, "m", "policy", tmp_path / "p.png")
+    assert out.is_file() and out.stat().st_size > 1000
+    raw = tiny_raw()
+    raw["studies"][0]["figures"] = [{"kind": "profiles", "metric": "coverage"}]
+    with pytest.raises(ValueError, match="profiles figure needs 'factor'"):
+        parse(raw)
+
+
 def test_report_flags_a_seed_that_failed_to_learn(tmp_path: Path) -> None:
     from stigmax.experiments.report import seed_rows
 
@@ -862,7 +874,7 @@ def test_nan_metrics_survive_the_table_and_are_left_out_of_means_and_tests(tmp_p
     assert anova["result"]["F"] == run_analysis(dropped, anova["spec"], 0.05)["result"]["F"]
     assert np.isfinite(anova["result"]["F"])
     report = write_report(exp, tmp_path, table).read_text()
-    assert "| rules | 5 | 1.05 [" in report and "failed" not in report
+    assert "| rules | 5 ep. | 1.05 [" in report and "failed" not in report
     assert (tmp_path / "figures" / "policies_1_cumulative.png").is_file()
 
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from stigmax.experiments.analysis import matched_pairs
+from stigmax.experiments.analysis import matched_pairs, units
 from stigmax.experiments.spec import level_label
 from stigmax.fileio import atomic_write_bytes
 
@@ -88,15 +88,17 @@ def _ticks(ax: Any, labels: Sequence[str]) -> None:
 def bars(
     frame: Any, metrics: Sequence[str], x: str, path: Path, hue: str | None = None, title: str = ""
 ) -> Path:
-    """Mean ± 95% CI of each metric per level of ``x`` (grouped by ``hue``), one panel per metric."""
+    """Mean ± 95% CI of each metric per level of ``x`` (grouped by ``hue``), one panel per metric;
+    the interval is over units (a trained policy's seed means, a scripted policy's episodes)."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.6), squeeze=False)
     xs = _levels(frame, x)
     hues = _levels(frame, hue) if hue else [None]
     width = 0.8 / len(hues)
     for ax, metric in zip(axes[0], metrics, strict=True):
+        per_unit = units(frame, metric, [x] + ([hue] if hue else []))
         for j, h in enumerate(hues):
-            part = frame if h is None else frame[frame[hue].map(level_label) == h]
+            part = per_unit if h is None else per_unit[per_unit[hue].map(level_label) == h]
             stats = [
                 _mean_ci(part[part[x].map(level_label) == lv][metric].to_numpy(np.float64))
                 if (part[x].map(level_label) == lv).any()
@@ -120,7 +122,8 @@ def bars(
 def lines(
     frame: Any, metrics: Sequence[str], x: str, path: Path, hue: str | None = None, title: str = ""
 ) -> Path:
-    """Mean ± 95% CI of each metric against a factor ``x``, one line per ``hue`` level.
+    """Mean ± 95% CI of each metric against a factor ``x``, one line per ``hue`` level; the
+    interval is over units (a trained policy's seed means, a scripted policy's episodes).
 
     A numeric ``x`` is placed by value; named levels (e.g. channel conditions) evenly, in the
     experiment file's order."""
@@ -130,8 +133,9 @@ def lines(
     numeric = np.issubdtype(np.asarray(frame[x]).dtype, np.number)
     order = None if numeric else _levels(frame, x)
     for ax, metric in zip(axes[0], metrics, strict=True):
+        per_unit = units(frame, metric, [x] + ([hue] if hue else []))
         for h in hues:
-            part = frame if h is None else frame[frame[hue].map(level_label) == h]
+            part = per_unit if h is None else per_unit[per_unit[hue].map(level_label) == h]
             if order is None:
                 xs = sorted(part[x].unique())
                 where = xs
@@ -147,6 +151,43 @@ def lines(
         if order is not None:
             _ticks(ax, order)
         _label(ax, x, metric, hue, grid="both")
+    return _finish(fig, path, title)
+
+
+def profiles(
+    frame: Any, metric: str, factor: str, path: Path, title: str = "", points: int = 101
+) -> Path:
+    """Performance profiles (rliable): for each level of ``factor``, the fraction of runs (a
+    trained policy's seeds, a scripted policy's episodes) scoring above τ, with a 95 % band, over
+    the range of the metric. A failed seed shows as a step near the bottom, which a mean hides."""
+    from stigmax.experiments import stats
+
+    plt = _plt()
+    per_unit = units(frame, metric, [factor])
+    groups = {
+        lv: per_unit[per_unit[factor].map(level_label) == lv][metric].to_numpy(np.float64)
+        for lv in _levels(per_unit, factor)
+    }
+    groups = {k: v[np.isfinite(v)] for k, v in groups.items() if np.isfinite(v).any()}
+    if not groups:
+        raise ValueError(f"profiles: no finite values of {metric!r}")
+    values = np.concatenate(list(groups.values()))
+    taus = np.linspace(values.min(), values.max(), points)
+    prof = stats.performance_profiles(groups, taus, reps=500)
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    for lv, p in prof.items():
+        kind = (
+            "seeds"
+            if (per_unit[per_unit[factor].map(level_label) == lv]["unit"] == "seed").all()
+            else "episodes"
+        )
+        line = ax.plot(taus, p["profile"], label=f"{lv} ({len(groups[lv])} {kind})")[0]
+        ax.fill_between(taus, p["low"], p["high"], alpha=0.2, color=line.get_color())
+    ax.set_xlabel(f"{_pretty(metric)} τ")
+    ax.set_ylabel("fraction of runs > τ")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     return _finish(fig, path, title)
 
 

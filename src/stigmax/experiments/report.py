@@ -28,7 +28,10 @@ def _fmt(x: float) -> str:
 
 
 def _means_table(frame: Any, study: Study) -> list[str]:
+    """Mean [95 % CI] of every study metric per combination of the varied factors, over units: a
+    trained policy's seed means, a scripted policy's episodes (``n`` says which)."""
     from stigmax.evaluation.summary import summarize
+    from stigmax.experiments.analysis import units
 
     factors = [f for f in study.factors if frame[f].nunique() > 1 or f == "policy"]
     metrics = list(study.metrics)
@@ -37,12 +40,15 @@ def _means_table(frame: Any, study: Study) -> list[str]:
     keys = [frame[f].map(level_label) for f in factors]
     for combo, part in frame.groupby(keys, sort=False) if factors else [((), frame)]:
         combo = combo if isinstance(combo, tuple) else (combo,)
-        cells = []
+        cells, n = [], ""
         for m in metrics:
-            values = part[m].to_numpy(np.float64)
+            u = units(part, m, factors)
+            values = u[m].to_numpy(np.float64)
             s = summarize(values[np.isfinite(values)])  # NaN: no value in that episode
             cells.append(f"{_fmt(s['mean'])} [{_fmt(s['ci95_low'])}, {_fmt(s['ci95_high'])}]")
-        lines.append("| " + " | ".join([*map(str, combo), str(len(part)), *cells]) + " |")
+            seeds, episodes = int((u["unit"] == "seed").sum()), int((u["unit"] == "episode").sum())
+            n = " + ".join([f"{seeds} seeds"] * bool(seeds) + [f"{episodes} ep."] * bool(episodes))
+        lines.append("| " + " | ".join([*map(str, combo), n, *cells]) + " |")
     return lines
 
 
@@ -146,6 +152,8 @@ def _figure(
         return F.lines(frame, metrics, fig["x"], out, fig.get("hue"), title)
     if fig["kind"] == "paired":
         return F.paired(frame, metrics[0], fig["factor"], fig["a"], fig["b"], out, title=title)
+    if fig["kind"] == "profiles":
+        return F.profiles(frame, metrics[0], fig["factor"], out, title=title)
     if fig["kind"] == "cumulative":
         labels = {k: fig[k] for k in ("xlabel", "ylabel") if k in fig}
         return F.cumulative(frame, fig["prefix"], out, fig.get("hue"), title=title, **labels)

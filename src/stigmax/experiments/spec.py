@@ -69,7 +69,7 @@ STUDY_KEYS = ("name", "title", "question", "finding", "factors", "fixed", "metri
 STUDY_KEYS += ("figures", "episodes", "notes")
 QUICK_KEYS = ("episodes", "training_seeds", "training_set", "levels", "studies")
 TESTS = tuple(ANALYSES)  # what analyses[].test may name: the tests analysis implements
-FIGURE_KINDS = ("bars", "lines", "paired", "training", "cumulative")
+FIGURE_KINDS = ("bars", "lines", "paired", "training", "cumulative", "profiles")
 FIGURE_KEYS = ("kind", "metric", "metrics", "x", "hue", "factor", "a", "b", "where", "title")
 FIGURE_KEYS += ("trainings", "prefix", "xlabel", "ylabel")
 ANALYSIS_KEYS = ("test", "metric", "factor", "factors", "x", "by", "where", "reference", "a", "b")
@@ -517,6 +517,8 @@ def _check_figure(
             )
     if kind in ("bars", "lines") and "x" not in fg:
         raise ValueError(f"{where}: a {kind} figure needs 'x' (the factor along the axis)")
+    if kind == "profiles" and "factor" not in fg:
+        raise ValueError(f"{where}: a profiles figure needs 'factor' (one profile per level)")
     if kind == "paired" and not all(k in fg for k in ("factor", "a", "b")):
         raise ValueError(f"{where}: a paired figure needs 'factor', 'a' and 'b' (plotted: a - b)")
     if kind == "cumulative":
