@@ -707,7 +707,7 @@ def test_controller_cells_follow_module_seeds_and_fingerprints(pick_registered: 
     assert same == {c.cell_id for c in again.cells() if c.policy in ("rr", "rules")}
 
     rules = next(c for c in exp.cells() if c.policy == "rules")
-    keys = {"policy", "train_seed", "training", "env", "overrides", "episodes", "seed"}
+    keys = {"policy", "train_seed", "training", "env", "overrides", "episodes", "seed", "code"}
     assert set(rules.as_dict()) == keys and {"factory", "modules"} <= set(ab[0].as_dict())
     # Pinned: the id of a plain cell, as committed results (runs/experiments/*/cells) name them.
     plain = Cell("rules", None, None, "foraging-v0", {"num_agents": 4}, 3, 0)

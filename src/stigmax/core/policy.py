@@ -96,6 +96,18 @@ def make_policy(name: str, env: MultiAgentEnv, **kwargs: Any) -> Policy:
     return _POLICIES[name](env, **kwargs)
 
 
+def policy_factory(name: str) -> Callable[..., Policy]:
+    """The factory registered as ``name`` (what :func:`make_policy` calls), e.g. to find its code.
+
+    Raises:
+        ValueError: for an unknown name.
+    """
+    load_scenarios()
+    if name not in _POLICIES:
+        raise ValueError(f"unknown policy {name!r}; available: {', '.join(sorted(_POLICIES))}")
+    return _POLICIES[name]
+
+
 def list_policies() -> list[str]:
     """Names accepted by :func:`make_policy`: every scenario's baselines, once they are loaded."""
     load_scenarios()

@@ -68,13 +68,16 @@ class Training:
     """Env overrides of this policy's evaluation cells, over the study's (e.g. how many message
     rounds it uses, which the env's byte count reads)."""
     fingerprint: str = dataclasses.field(default="", compare=False)
-    """Hash of the train config file and the overrides, so a cell of a retrained policy is new.
-    Taken once, when the training is made: editing the file mid-run must not re-key the cells."""
+    """What the training computes (:func:`identity.training_fingerprint`: the parsed config with
+    the overrides, and the code of its env and trainer), so a cell of a retrained policy is new
+    and a comment edit in the file is not. Taken once, when the training is made: editing the file
+    mid-run must not re-key the cells."""
 
     def __post_init__(self) -> None:
         if not self.fingerprint:
-            text = Path(self.config).read_text() + json.dumps(self.set, sort_keys=True, default=str)
-            object.__setattr__(self, "fingerprint", hashlib.sha256(text.encode()).hexdigest()[:16])
+            from stigmax.experiments.identity import training_fingerprint
+
+            object.__setattr__(self, "fingerprint", training_fingerprint(self.config, self.set))
 
     def overrides(self, seed: int) -> dict[str, Any]:
         """The ``stigmax train --set`` overrides of one seed's run."""
@@ -149,6 +152,7 @@ class Cell:
     deterministic: bool = True  # a trained policy acts greedily (False: samples its actions)
     factory: str | None = None  # a controller's registered factory (``policy`` is its name)
     modules: dict[str, Module] | None = None  # a controller's modules, by factory keyword
+    code: str = ""  # the code version of the env and the policy (identity.cell_code)
 
     @property
     def cell_id(self) -> str:
@@ -156,15 +160,19 @@ class Cell:
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
     def as_dict(self) -> dict[str, Any]:
-        """The fields that identify the cell. ``deterministic`` only when False, ``factory`` and
-        ``modules`` only for a controller, so cells written before those fields existed keep their
-        ids (and are not recomputed)."""
+        """The fields that identify the cell: what it computes. A trained policy is its training's
+        fingerprint, not its name (two trainings of one config share their cells);
+        ``deterministic`` only when False, ``factory`` and ``modules`` only for a controller."""
         out = dataclasses.asdict(self)
         if out["deterministic"]:
             del out["deterministic"]
         for key in ("factory", "modules"):
             if out[key] is None:
                 del out[key]
+        if not out["code"]:  # a cell made by hand, without a code version
+            del out["code"]
+        if self.training is not None and self.modules is None:
+            del out["policy"]
         return out
 
     def trained_runs(self) -> list[tuple[str, int]]:
@@ -175,6 +183,19 @@ class Cell:
             return [(self.policy, self.train_seed)]
         names = dict.fromkeys(m.source for m in self.modules.values() if m.fingerprint is not None)
         return [(n, self.train_seed) for n in names]
+
+
+def cell_code(env: str, policy: str | None, modules: tuple[str, ...] = ()) -> str:
+    """The code version of a cell: the env's, and a scripted policy's (or a controller factory's
+    and its scripted modules'); a trained policy's code is in its training's fingerprint. A policy
+    that is a run directory rather than a registered name counts as trained code."""
+    from stigmax.core.policy import list_policies
+    from stigmax.experiments import identity
+
+    names = [n for n in (policy, *modules) if n is not None]
+    known = set(list_policies())
+    parts = {n: identity.policy_code(n) if n in known else identity.trained_code() for n in names}
+    return identity.digest({"env": identity.env_code(env), "policy": parts})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,9 +261,18 @@ class Experiment:
                 seeds: Sequence[int | None] = training.seeds if training else (None,)
                 fp = training.fingerprint if training else None
                 det = training.deterministic if training else True
+                code = cell_code(self.env, None if training else policy)
                 for seed in seeds:
                     cell = Cell(
-                        policy, seed, fp, self.env, overrides, study.episodes, self.seed, det
+                        policy,
+                        seed,
+                        fp,
+                        self.env,
+                        overrides,
+                        study.episodes,
+                        self.seed,
+                        det,
+                        code=code,
                     )
                     out.append(StudyCell(study.name, cell, labels))
         return out
@@ -265,9 +295,24 @@ class Experiment:
         fp = hashlib.sha256(text.encode()).hexdigest()[:16]
         trainings = ctl.trainings(self.training)
         seeds: Sequence[int | None] = trainings[0].seeds if trainings else (None,)
+        code = cell_code(
+            self.env,
+            ctl.policy,
+            tuple(m.source for m in modules.values() if m.fingerprint is None),
+        )
         return [
             Cell(
-                name, seed, fp, self.env, overrides, episodes, self.seed, True, ctl.policy, modules
+                name,
+                seed,
+                fp,
+                self.env,
+                overrides,
+                episodes,
+                self.seed,
+                True,
+                ctl.policy,
+                modules,
+                code,
             )
             for seed in seeds
         ]
