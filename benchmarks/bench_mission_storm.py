@@ -173,15 +173,33 @@ async def _worker(spec: dict[str, Any]) -> dict[str, Any]:
 
     drivers = [asyncio.create_task(drive(k, r)) for k, r in enumerate(robots)]
     drops: list[float] = []
+    watchers: set[asyncio.Task[None]] = set()
+
+    async def report_resumed(group: list[TimedRobot], since: float) -> None:
+        """Prints ``resumed`` once every robot of ``group`` was welcomed after ``since``."""
+        while not all(r.welcomed_at and r.welcomed_at[-1] > since for r in group):
+            await asyncio.sleep(0.02)
+        last = max(min(t for t in r.welcomed_at if t > since) for r in group) if group else since
+        print(json.dumps({"event": "resumed", "at": last}), flush=True)
+
+    def watch(group: list[TimedRobot], since: float) -> None:
+        task = asyncio.create_task(report_resumed(group, since))
+        watchers.add(task)
+        task.add_done_callback(watchers.discard)
+
     while True:
         cmd = await commands.get()
         if cmd["cmd"] == "drop":
             drops.append(time.monotonic())
-            for r in robots:
+            group = [r for r in robots if r.robot_id in storm_ids]
+            for r in group:
                 ws = r.connection
-                if r.robot_id in storm_ids and ws is not None and ws.transport is not None:
+                if ws is not None and ws.transport is not None:
                     ws.transport.abort()  # the link dies: no close frame either way
             print(json.dumps({"event": "dropped", "at": drops[-1]}), flush=True)
+            watch(group, drops[-1])
+        elif cmd["cmd"] == "restart":  # the server is about to stop: everyone comes back
+            watch(robots, cmd["at"])
         elif cmd["cmd"] == "stop":
             break
         elif cmd["cmd"] == "abort":
@@ -246,6 +264,15 @@ async def _start_server(
     return server, ready["url"], time.monotonic()
 
 
+async def _event(child: Child, name: str, timeout: float) -> dict[str, Any]:
+    """The child's next ``name`` event, skipping others (a late ``resumed``, say)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        msg = await child.event(max(0.1, deadline - time.monotonic()), f"{name!r}")
+        if msg.get("event") == name:
+            return msg
+
+
 def _resumed(welcomed: dict[str, list[float]], ids: Sequence[str], after: float) -> float | None:
     """When the last of ``ids`` was welcomed again after ``after`` (None: one never was)."""
     last = after
@@ -303,35 +330,45 @@ async def run_storm(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
                     env,
                 )
             )
-        await asyncio.gather(*(c.event(120.0 + 0.2 * n, "connecting") for c in workers))
+        await asyncio.gather(*(_event(c, "ready", 120.0 + 0.2 * n) for c in workers))
         print(f"{n} robots connected over {w} load processes; steady {args.steady:g} s", flush=True)
 
-        async def send(cmd: str) -> None:
+        async def send(cmd: str, **extra: Any) -> None:
             for c in workers:
                 assert c.proc.stdin is not None
-                c.proc.stdin.write((json.dumps({"cmd": cmd}) + "\n").encode())
+                c.proc.stdin.write((json.dumps({"cmd": cmd, **extra}) + "\n").encode())
                 await c.proc.stdin.drain()
+
+        async def resumed(what: str) -> None:
+            """Until every load process says its robots are back (or the timeout)."""
+            try:
+                await asyncio.gather(*(_event(c, "resumed", args.resume_timeout) for c in workers))
+            except RuntimeError as e:
+                print(f"not every robot resumed ({what}): {e}", flush=True)
 
         await asyncio.sleep(args.steady)
         marks: dict[str, float] = {}
         if args.mode in ("drop", "both"):
             await send("drop")
-            drops = await asyncio.gather(*(c.event(30.0, "the drop") for c in workers))
+            drops = await asyncio.gather(*(_event(c, "dropped", 30.0) for c in workers))
             marks["drop"] = min(d["at"] for d in drops)
-            print(f"dropped {storm_n} robots; waiting {args.settle:g} s", flush=True)
+            await resumed("the dropped robots back")
+            print(f"dropped {storm_n} robots, all back; then {args.settle:g} s", flush=True)
             await asyncio.sleep(args.settle)
         if args.mode in ("restart", "both"):
             marks["stop"] = time.monotonic()
+            await send("restart", at=marks["stop"])
             await server.stop(signal.SIGINT, 60.0)
             server, _, marks["ready"] = await _start_server(
                 tmp, data_dir, tokens, port, cfg, 1, env
             )
             servers.append(server)
             print(f"server restarted in {marks['ready'] - marks['stop']:.1f} s", flush=True)
+            await resumed("every robot back")
             await asyncio.sleep(args.settle)
         marks["end"] = time.monotonic()
         await send("stop")
-        await asyncio.gather(*(c.event(120.0, "finishing") for c in workers))
+        await asyncio.gather(*(_event(c, "done", 180.0) for c in workers))
     finally:
         for c in workers:
             with contextlib.suppress(BaseException):
@@ -344,6 +381,10 @@ async def run_storm(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         (busy1[0] - busy0[0]) / max(1e-9, busy1[1] - busy0[1]) * (os.cpu_count() or 1)
     )
 
+    missing = [k for k in range(w) if not (tmp / f"worker{k}.json").exists()]
+    if missing:
+        tails = "; ".join(f"load process {k}{workers[k].tail() or ': no stderr'}" for k in missing)
+        raise RuntimeError(f"load process(es) {missing} wrote no results: {tails}")
     results = [json.loads((tmp / f"worker{k}.json").read_text()) for k in range(w)]
     acks: dict[str, list[list[float]]] = {}
     welcomed: dict[str, list[float]] = {}
@@ -467,7 +508,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--storm-robots", type=int, help="robots that drop in the drop storm (default: 80%%)"
     )
     p.add_argument("--steady", type=float, default=8.0, help="seconds of load before a storm")
-    p.add_argument("--settle", type=float, default=8.0, help="seconds after each storm")
+    p.add_argument(
+        "--settle", type=float, default=8.0, help="seconds of load after the fleet is back"
+    )
+    p.add_argument(
+        "--resume-timeout", type=float, default=120.0, help="most seconds to wait for the fleet"
+    )
     p.add_argument("--hello-rate-hz", type=float, default=200.0)
     p.add_argument("--hello-burst", type=int, default=50)
     p.add_argument("--max-pending-hellos", type=int, default=64)
