@@ -431,6 +431,10 @@ async def run_storm(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "deposits_sent": len(sent),
         "deposits_unacked": sum(len(r["unacked"]) for r in results),
         "deposits_missing_from_store": len(sent.keys() - stored.keys()),
+        # the promise: an acked deposit is durable (the others are still held by their clients)
+        "acked_deposits_missing_from_store": len(
+            sent.keys() - stored.keys() - {(u[0], u[1]) for r in results for u in r["unacked"]}
+        ),
         "store_rows_not_sent": len(stored.keys() - sent.keys()),
         "store_duplicate_rows": len(rows) - len(stored),
         "store_mismatched": sum(1 for k in sent.keys() & stored.keys() if sent[k] != stored[k]),
@@ -483,6 +487,7 @@ def _report(r: dict[str, Any]) -> tuple[bool, list[str]]:
         for k in (
             "deposits_unacked",
             "deposits_missing_from_store",
+            "acked_deposits_missing_from_store",
             "store_rows_not_sent",
             "store_duplicate_rows",
             "store_mismatched",

@@ -7,6 +7,7 @@ and the vectorised patches of a tick against the one-robot patch they replace.
 from __future__ import annotations
 
 import asyncio
+import json
 import random
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ from websockets.exceptions import InvalidStatus
 from stigmax.mission.client import Backoff, RobotClient
 from stigmax.mission.config import MissionConfig
 from stigmax.mission.field import MissionField, neighbour_summaries, neighbour_summary
-from stigmax.mission.messages import encode
+from stigmax.mission.messages import Welcome, encode
 from stigmax.mission.server import MissionControl
 
 TOKENS = {f"r{i}": f"t{i}" for i in range(8)}
@@ -388,3 +389,45 @@ def test_an_on_demand_patch_counts_the_others_at_the_last_tick_not_itself(tmp_pa
             await b.close()
 
     run(body())
+
+
+def test_an_unacked_deposit_is_resent_with_a_doubling_timeout() -> None:
+    """Against a server that welcomes and never acks, on a clock the test moves: the deposit is
+    sent at t=0, then again at 1, 3 and 7 s (``ack_timeout_s`` 1, doubling), each time the robot
+    next sends something; never a copy per message, whatever the rate."""
+    clock = FakeClock()
+    received: list[float] = []
+
+    async def body() -> None:
+        async def handler(ws: Any) -> None:
+            await ws.recv()  # the hello
+            welcome = Welcome(
+                robot_id="r1",
+                arena_size=ARENA,
+                grid_size=GRID,
+                patch_radius=1,
+                tick_hz=10.0,
+            )
+            await ws.send(encode(welcome), text=True)
+            async for raw in ws:
+                if json.loads(raw)["type"] == "deposit":
+                    received.append(clock.now - 1000.0)
+
+        async with websockets.serve(handler, "127.0.0.1", 0) as server:
+            port = next(iter(server.sockets)).getsockname()[1]
+            robot = RobotClient(
+                f"ws://127.0.0.1:{port}/robot", "r1", "t1", clock=clock, ack_timeout_s=1.0
+            )
+            await robot.connect()
+            await robot.deposit(1.0, 1.0, 0.5)
+            await _until(lambda: len(received) == 1)
+            for _ in range(16):  # 8 s in half seconds, a telemetry each (the trigger)
+                clock.advance(0.5)
+                await robot.send_telemetry(1.0, 1.0, 0.0)
+                await asyncio.sleep(0.05)  # the server reads what was sent before time moves
+            await _until(lambda: len(received) >= 4)
+            await asyncio.sleep(0.05)
+            await robot.close()
+
+    run(body())
+    assert received == [0.0, 1.0, 3.0, 7.0]

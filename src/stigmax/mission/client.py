@@ -164,7 +164,8 @@ class RobotClient:
     once; the budget is spent after every ack and every message sent), so a long outage's backlog
     does not burst past the server's per-robot rate limit (``rate_hz`` 50 by default, of which a
     10 Hz robot uses about 22); one not acked within ``ack_timeout_s`` on ``clock`` is sent again
-    the same way (the server drops what it refuses and logs a resend only once).
+    the same way, the wait doubling with each such resend of it (up to 64x), so an overloaded
+    server whose acks come late is not buried under copies (it logs a resend only once).
     """
 
     def __init__(
@@ -210,6 +211,7 @@ class RobotClient:
         self._clock = clock
         self._resend_budget = RateLimiter(resend_rate_hz, resend_burst, clock)
         self._sent_at: dict[int, float] = {}  # seq -> when last sent on the current connection
+        self._resends: dict[int, int] = {}  # seq -> resends after a timeout (the wait doubles)
         self.open_timeout_s = open_timeout_s
         self._seq = int(seq_start) if seq_start is not None else time.time_ns() // 1000
         self._ws: ClientConnection | None = None
@@ -338,12 +340,14 @@ class RobotClient:
 
     def _overdue(self, limit: float) -> list[Deposit]:
         """Up to ``limit`` un-acked deposits, oldest first, not sent on this connection yet or
-        sent more than ``ack_timeout_s`` ago (the server dropped it, say ``rate_limited``)."""
+        sent more than ``ack_timeout_s · 2**resends`` ago (the server dropped it, say
+        ``rate_limited``, or is too busy to ack it in time)."""
         now = self._clock()
         out: list[Deposit] = []
         for seq, deposit in self._unacked.items():  # insertion order: seq order
             sent = self._sent_at.get(seq)
-            if sent is None or now - sent >= self.ack_timeout_s:
+            wait = self.ack_timeout_s * 2.0 ** min(self._resends.get(seq, 0), 6)
+            if sent is None or now - sent >= wait:
                 out.append(deposit)
                 if len(out) >= limit:
                     break
@@ -362,6 +366,8 @@ class RobotClient:
         now = self._clock()
         for deposit in due:  # all marked before the first await: no twin sends them too
             budget.allow()
+            if deposit.seq in self._sent_at:  # sent on this connection before: a timeout
+                self._resends[deposit.seq] = self._resends.get(deposit.seq, 0) + 1
             self._sent_at[deposit.seq] = now
         for deposit in due:
             try:
@@ -427,6 +433,7 @@ class RobotClient:
             self.acked += 1
             self._unacked.pop(msg.seq, None)
             self._sent_at.pop(msg.seq, None)
+            self._resends.pop(msg.seq, None)
             if not self._unacked:
                 self._all_acked.set()
             return True
