@@ -49,7 +49,30 @@ def machine() -> str:
     return platform.processor() or platform.machine()
 
 
-def run_ours(config_path: Path, env_steps: int, seeds: int, seed: int, out: Path) -> dict:
+def time_limit_as_terminal(env: object) -> object:
+    """``env`` with its time limit reported as ``terminated`` instead of ``truncated``: how
+    JaxMARL's MAPPO treats it (``done`` ends the return, no bootstrap). A diagnostic variant."""
+    from stigmax.core.env import Wrapper
+
+    class TimeLimitTerminal(Wrapper):
+        def step_env(self, key, state, actions, params):
+            obs, state, reward, terminated, truncated, info = self.env.step_env(
+                key, state, actions, params
+            )
+            return obs, state, reward, terminated | truncated, truncated & False, info
+
+    return TimeLimitTerminal(env)  # type: ignore[arg-type]
+
+
+def run_ours(
+    config_path: Path,
+    env_steps: int,
+    seeds: int,
+    seed: int,
+    out: Path,
+    overrides: dict | None = None,
+    terminal: bool = False,
+) -> dict:
     """Our MAPPO from the config file, ``seeds`` seeds one after another; curves and timings,
     written to ``out`` after every seed (a cut-off run keeps the seeds it finished)."""
     import jax
@@ -60,8 +83,10 @@ def run_ours(config_path: Path, env_steps: int, seeds: int, seed: int, out: Path
     from stigmax.algos.mappo_config import make_config
 
     raw = yaml.safe_load(config_path.read_text())
-    algo = {**raw["algo"], "total_env_steps": env_steps}
+    algo = {**raw["algo"], "total_env_steps": env_steps, **(overrides or {})}
     env = stigmax.make(raw["env"], **raw.get("env_config", {}))
+    if terminal:
+        env = time_limit_as_terminal(env)
     cfg = make_config(algo)
     train = make_train(cfg, env)
     trainer = train.trainer  # type: ignore[attr-defined]
@@ -88,6 +113,7 @@ def run_ours(config_path: Path, env_steps: int, seeds: int, seed: int, out: Path
         result = _ours_result(raw, cfg, trainer, jax.__version__, seed, returns, episodes, run_s)
         result["compile_s"] = compile_s
         result["config_file"] = str(config_path.relative_to(REPO))
+        result["variant"] = {"algo_overrides": overrides or {}, "time_limit_as_terminal": terminal}
         out.write_text(json.dumps(result) + "\n")
     return result
 
@@ -131,20 +157,57 @@ def final_returns(curves: np.ndarray, tail: float) -> np.ndarray:
     return np.nanmean(curves[:, -k:], axis=1)
 
 
+def scripted_returns(env_id: str, episodes: int = 512) -> dict[str, float]:
+    """Mean episode return (summed over agents) of the ``random`` and ``mpe_assigned`` policies
+    over ``episodes`` fresh episodes each: reference levels for the figure."""
+    import jax
+    import jax.numpy as jnp
+
+    import stigmax
+    from stigmax.core.policy import make_policy
+
+    env = stigmax.make(env_id)
+    steps = int(env.default_params.max_steps)
+    out = {}
+    for name in ("random", "mpe_assigned"):
+        policy = make_policy(name, env)
+
+        def episode(key: jax.Array, policy=policy) -> jax.Array:
+            k_reset, k_run = jax.random.split(key)
+            obs, state = env.reset(k_reset)
+
+            def step(carry: tuple, k: jax.Array) -> tuple[tuple, jax.Array]:
+                obs, state = carry
+                k_act, k_env = jax.random.split(k)
+                act, _ = policy.act(k_act, obs, policy.init_carry(env.num_agents))
+                obs, state, r, *_ = env.step_env(k_env, state, act, env.default_params)
+                return (obs, state), jnp.sum(r)
+
+            return jnp.sum(jax.lax.scan(step, (obs, state), jax.random.split(k_run, steps))[1])
+
+        keys = jax.random.split(jax.random.PRNGKey(123), episodes)
+        out[name] = float(jnp.mean(jax.jit(jax.vmap(episode))(keys)))
+    return out
+
+
 def report(results: Path, tail: float) -> dict:
-    """Summary numbers and the figure from ``ours.json`` and ``jaxmarl.json``."""
+    """Summary numbers and the figure from ``jaxmarl.json``, ``ours.json`` and any variant of ours
+    (``ours_<label>.json``, e.g. ``--time-limit-terminal``), each against JaxMARL's seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = {
-        name: json.loads((results / f"{name}.json").read_text()) for name in ("ours", "jaxmarl")
-    }
-    summary: dict[str, object] = {"tail_share": tail}
+    names = ["jaxmarl", "ours", *sorted(p.stem for p in results.glob("ours_*.json"))]
+    runs = {name: json.loads((results / f"{name}.json").read_text()) for name in names}
+    summary: dict[str, object] = {"tail_share": tail, "machine": runs["ours"]["machine"]}
     fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    palette = iter(["tab:green", "tab:purple", "tab:red", "tab:brown"])
     colours = {"ours": "tab:blue", "jaxmarl": "tab:orange"}
-    labels = {"ours": "stigmax MAPPO (ours)", "jaxmarl": "JaxMARL MAPPO-RNN"}
+    labels = {"ours": "stigmax MAPPO, JaxMARL's settings", "jaxmarl": "JaxMARL MAPPO-RNN"}
+    for name in names[2:]:
+        colours[name] = next(palette)
+        labels[name] = "stigmax, " + name.removeprefix("ours_").replace("_", " ")
     for name, run in runs.items():
         curves = np.asarray(run["return_mean_ended"], np.float64)
         x = np.asarray(run["env_steps"], np.float64)
@@ -159,21 +222,30 @@ def report(results: Path, tail: float) -> dict:
             "compile_s": run["compile_s"],
             "run_s_per_seed": run["run_s"],
             "env_steps_per_s_per_seed": run["env_steps_per_s"],
-            "machine": run.get("machine", ""),
+            "variant": run.get("variant", {}),
         }
         for c in curves:
             ax.plot(x, c, color=colours[name], alpha=0.25, lw=0.8)
         ax.plot(x, np.nanmean(curves, axis=0), color=colours[name], lw=2.0, label=labels[name])
-    ours, theirs = summary["ours"], summary["jaxmarl"]  # type: ignore[assignment]
-    summary["pass"] = bool(ours["final_return_mean"] >= min(theirs["final_return_per_seed"]))
-    summary["speed_ratio_ours_over_jaxmarl"] = float(
-        np.mean(ours["env_steps_per_s_per_seed"]) / np.mean(theirs["env_steps_per_s_per_seed"])
-    )
+    levels = scripted_returns(runs["ours"]["scenario"])
+    summary["scripted_returns"] = levels
+    for name, style in (("random", ":"), ("mpe_assigned", "--")):
+        ax.axhline(levels[name], color="grey", ls=style, lw=1.0, label=f"{name} policy")
+    theirs = summary["jaxmarl"]
+    for name in names[1:]:
+        ours = summary[name]
+        ours["pass"] = bool(  # type: ignore[index]
+            ours["final_return_mean"] >= min(theirs["final_return_per_seed"])  # type: ignore[index]
+        )
+        ours["speed_ratio_over_jaxmarl"] = float(  # type: ignore[index]
+            np.mean(ours["env_steps_per_s_per_seed"])  # type: ignore[index]
+            / np.mean(theirs["env_steps_per_s_per_seed"])  # type: ignore[index]
+        )
     ax.set_xlabel("env steps (per seed)")
     ax.set_ylabel("episode return, summed over agents")
-    ax.set_title("MPE simple_spread, 3 agents: MAPPO-RNN at JaxMARL's settings (thin: seeds)")
+    ax.set_title("MPE simple_spread, 3 agents, MAPPO-RNN (thin lines: seeds)", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(results / "return_curves.png", dpi=120)
     (results / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -191,11 +263,31 @@ def main() -> None:
     parser.add_argument("--peer-python", type=Path, help="jaxmarl: the JaxMARL venv's python")
     parser.add_argument("--jaxmarl-repo", type=Path, help="jaxmarl: a JaxMARL checkout")
     parser.add_argument("--tail", type=float, default=0.1, help="report: share of final updates")
+    parser.add_argument("--label", default="ours", help="ours: result file <label>.json")
+    parser.add_argument(
+        "--set", action="append", default=[], help="ours: algo override key=value (a variant)"
+    )
+    parser.add_argument(
+        "--time-limit-terminal",
+        action="store_true",
+        help="ours: treat the time limit as terminal, as JaxMARL's MAPPO does (a variant)",
+    )
     args = parser.parse_args()
     args.results.mkdir(parents=True, exist_ok=True)
     if args.step == "ours":
-        out = args.results / "ours.json"
-        result = run_ours(args.config.resolve(), args.env_steps, args.seeds, args.seed, out)
+        import yaml
+
+        out = args.results / f"{args.label}.json"
+        sets = {k: yaml.safe_load(v) for k, v in (x.split("=", 1) for x in args.set)}
+        result = run_ours(
+            args.config.resolve(),
+            args.env_steps,
+            args.seeds,
+            args.seed,
+            out,
+            sets,
+            args.time_limit_terminal,
+        )
         print(json.dumps({k: result[k] for k in ("compile_s", "run_s", "env_steps_per_s")}))
     elif args.step == "jaxmarl":
         if args.peer_python is None or args.jaxmarl_repo is None:
