@@ -12,7 +12,10 @@ algo:
   actor_lr: 0.0005
   critic_lr: 0.0005
   clip_eps: 0.2
-  ent_coef: 0.01
+  ent_coef: 0.03          # entropy bonus 0.03 -> 0.01 over the first half (issue 20): at a constant
+  ent_schedule: linear    # 0.01, 4 of 10 seeds collapsed to turning in place by update 50, the per-
+  ent_coef_final: 0.01    # contact collision penalty making 'stand still' a local optimum before
+  ent_anneal_fraction: 0.5  # any agent found food (docs/results/foraging_seeds/)
   max_grad_norm: 10.0
   hidden: 32              # GRU/MLP width; 64 halves the speed on CPU
   layer_norm: false       # observations are already on a unit scale; LayerNorm's backward is slow on CPU
