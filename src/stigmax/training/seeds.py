@@ -158,7 +158,6 @@ def train_seeds(
     if eval_key not in entry.evaluators:
         entry.evaluators[eval_key] = make_policy_evaluator(setup, *eval_key)
     evaluate = jax.jit(jax.vmap(entry.evaluators[eval_key]))
-    init = jax.jit(jax.vmap(trainer.init))
 
     def chunk(ts: Any, n: int) -> tuple[Any, dict[str, jax.Array]]:
         ts, metrics = jax.vmap(trainer.run, in_axes=(0, None))(ts, n)
@@ -187,7 +186,9 @@ def train_seeds(
                 keys=("return", lead, "collapsed"),
             )
         )
-        ts = init(keys)
+        # Each seed's initial state from the single-seed init program, stacked: the same states as a
+        # single-seed run (and a jitted vmap of the foraging init hung on XLA:CPU, jax 0.8).
+        ts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *(entry.init(k) for k in keys))
         while True:
             done = int(ts.update[0])
             remaining = -(
