@@ -84,6 +84,7 @@ nav:
       - search-track-v0: scenarios/search_track.md
       - boxes-v0: scenarios/boxes.md
       - urban-v0: scenarios/urban.md
+      - mpe-simple-spread-v0: scenarios/mpe.md
   - Training: training.md
   - Experiments: experiments.md
   - Performance: performance.md
@@ -101,6 +102,7 @@ nav:
       - Search and track: results/search_track/report.md
       - Modular foraging: results/modular_foraging/report.md
       - Urban swarm: results/urban/report.md
+      - MAPPO against JaxMARL (MPE): results/mpe_validation/report.md
   - API reference:
       - api/index.md
       - core: api/core.md
