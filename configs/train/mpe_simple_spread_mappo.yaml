@@ -23,7 +23,9 @@ algo:
   huber_delta: 1.0e+06      # JaxMARL's value loss is 0.5 * squared error: no Huber branch
   ent_coef: 0.01            # ENT_COEF 0.01
   vf_coef: 0.5              # VF_COEF 0.5
-  value_norm: false         # JaxMARL has no value normalisation
+  value_norm: false         # JaxMARL has no value normalisation. With our time-limit bootstrap this
+                            # ends below JaxMARL; value_norm: true (our default) ends above it
+                            # (docs/results/mpe_validation/report.md)
   hidden: 128               # FC_DIM_SIZE 128 and GRU_HIDDEN_DIM 128
   mlp_layers: 2             # JaxMARL: Dense 128 -> GRU -> Dense 128 -> head; ours puts both Dense
                             # layers before the GRU (no post-GRU layer exists here)
