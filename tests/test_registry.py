@@ -43,15 +43,20 @@ def fresh_discovery(monkeypatch):
 
 def test_every_builtin_scenario_folder_is_discovered():
     folders = {p.name for p in SCENARIO_DIR.iterdir() if (p / "__init__.py").is_file()}
-    assert folders == {"foraging", "flocking", "search_track", "boxes", "urban"}
+    assert folders == {"foraging", "flocking", "search_track", "boxes", "urban", "mpe"}
     registry.load_scenarios()
     for folder in folders:
         assert f"stigmax.scenarios.{folder}" in sys.modules
-    assert {"foraging-v0", "flocking-v0", "search-track-v0", "boxes-v0", "urban-v0"} <= set(
-        registry.list_envs()
-    )
+    assert {
+        "foraging-v0",
+        "flocking-v0",
+        "search-track-v0",
+        "boxes-v0",
+        "urban-v0",
+        "mpe-simple-spread-v0",
+    } <= set(registry.list_envs())
     # Each scenario's baselines register with the scenarios, not with a hard-coded list.
-    assert {"rules", "boids", "search_sweep", "boxes_fsm", "urban_bdi"} <= set(
+    assert {"rules", "boids", "search_sweep", "boxes_fsm", "urban_bdi", "mpe_assigned"} <= set(
         core_policy.list_policies()
     )
 
