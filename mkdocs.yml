@@ -103,6 +103,7 @@ nav:
       - Modular foraging: results/modular_foraging/report.md
       - Urban swarm: results/urban/report.md
       - MAPPO against JaxMARL (MPE): results/mpe_validation/report.md
+      - Foraging seeds (collapse): results/foraging_seeds/README.md
   - API reference:
       - api/index.md
       - core: api/core.md
