@@ -89,10 +89,12 @@ def summarize(batches: list[Path], out: Path, early: tuple[int, ...]) -> list[di
         for u in early:
             r = by_update.get(u)
             for k in DIAGNOSTICS:
-                row[f"{k}@{u}"] = float(r[k]) if r is not None and k in r else float("nan")
+                v = r.get(k) if r is not None else None
+                row[f"{k}@{u}"] = float(v) if v is not None else float("nan")  # JSON null = NaN
         rows.append(row)
         curves[label] = {
-            k: [(r["update"], r.get(k, float("nan"))) for r in recs] for k in DIAGNOSTICS
+            k: [(r["update"], r[k] if r.get(k) is not None else float("nan")) for r in recs]
+            for k in DIAGNOSTICS
         }
         curves[label]["eval/food_delivered"] = evals
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -123,7 +125,7 @@ def _figure(curves: dict[str, dict[str, list]], path: Path) -> None:
         ("explained_variance", "explained variance"),
         ("advantage_std", "advantage std (raw)"),
     )
-    batches = sorted({label.split("/")[0] for label in curves}, key=list(curves).index)
+    batches = list(dict.fromkeys(label.split("/")[0] for label in curves))  # in order
     by_batch = len(batches) > 1  # several batches: one colour per batch, else one per seed
     colours = plt.get_cmap("tab10")
     fig, axes = plt.subplots(2, 3, figsize=(15, 8), constrained_layout=True)
@@ -151,10 +153,10 @@ def _figure(curves: dict[str, dict[str, list]], path: Path) -> None:
 def evaluate(
     batches: list[Path], episodes: int, out: Path, step: int | None = None
 ) -> list[dict[str, Any]]:
-    """Each seed's final greedy policy vs the rule-based swarm, same episode keys; Welch per seed.
+    """Each seed's final policy, greedy and sampled, vs the rule-based swarm, same episode keys;
+    Welch per seed.
 
-    One compiled evaluator for the learned policies (their parameters are an argument) and one for
-    the rules; seed ``s`` plays the episodes of key ``PRNGKey(10_000 + s)`` with both.
+    One compiled evaluator per learned mode (the parameters are an argument) and one for the rules; seed ``s`` plays the episodes of key ``PRNGKey(10_000 + s)`` with both.
     """
     import jax
 
@@ -166,13 +168,14 @@ def evaluate(
     from stigmax.training import load_run, make_policy_evaluator
 
     rows: list[dict[str, Any]] = []
-    learned_eval = rules_eval = None
+    learned_eval = sampled_eval = rules_eval = None
     for d in _seed_dirs(batches):
         setup, ts = load_run(d, step)
         if learned_eval is None:
             env = setup.env
             params = env.default_params
             learned_eval = make_policy_evaluator(setup, episodes, True)
+            sampled_eval = make_policy_evaluator(setup, episodes, False)
             rules = make_policy("rules", env)
             rules_eval = jax.jit(
                 lambda key, rules=rules, env=env, params=params: make_evaluate(
@@ -183,7 +186,8 @@ def evaluate(
         key = jax.random.PRNGKey(10_000 + seed)
         a = np.asarray(jax.device_get(learned_eval(ts.actor_params, key))["food_delivered"])
         b = np.asarray(jax.device_get(rules_eval(key))["food_delivered"])
-        t = welch_t(a, b)
+        c = np.asarray(jax.device_get(sampled_eval(ts.actor_params, key))["food_delivered"])
+        t, ts_ = welch_t(a, b), welch_t(c, b)
         row = {
             "batch": d.parent.name,
             "seed": seed,
@@ -193,12 +197,16 @@ def evaluate(
             "diff": float(t["mean_diff"]),
             "p": float(t["p"]),
             "beats_rules": bool(t["mean_diff"] > 0 and t["p"] < 0.05),
+            "sampled_food": float(c.mean()),
+            "sampled_p": float(ts_["p"]),
+            "sampled_beats_rules": bool(ts_["mean_diff"] > 0 and ts_["p"] < 0.05),
         }
         rows.append(row)
         print(
             f"  {row['batch']} seed {seed:4d} ({row['env_steps']:,} env steps): learned "
             f"{row['learned_food']:6.1f}  rules {row['rules_food']:6.1f}  p = {row['p']:.2g}  "
-            f"beats: {row['beats_rules']}",
+            f"beats: {row['beats_rules']}; sampled {row['sampled_food']:6.1f} "
+            f"p = {row['sampled_p']:.2g} beats: {row['sampled_beats_rules']}",
             flush=True,
         )
     payload = {"episodes": episodes, "machine": machine_info(), "rows": rows}
