@@ -60,6 +60,9 @@ def test_seed_k_of_a_batch_equals_the_single_seed_run(cue_env, tmp_path):
             "episode/return",
         ):
             np.testing.assert_allclose(b[key], s[key], rtol=2e-4, atol=1e-5, err_msg=key)
+    # Both runners flag a collapse the same way (the lead metric of the latest evaluation).
+    assert [b["collapsed"] for b in batch_recs] == [s["collapsed"] for s in single_recs]
+    assert [b["collapsed"] for b in batch_recs] == [False, batch_recs[-1]["eval/hits"] < 0.5]
     # The two seeds of the batch did not train the same thing.
     assert _records(dirs[0])[-1]["policy_loss"] != batch_recs[-1]["policy_loss"]
     # Each seed directory is an ordinary run: its config says its seed, its checkpoint loads.
