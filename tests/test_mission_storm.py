@@ -345,6 +345,49 @@ def test_a_backlog_is_resent_at_the_clients_pace_not_past_the_servers_rate_limit
     run(body())
 
 
+def test_a_drain_resends_a_backlog_the_robot_no_longer_sends_past(tmp_path: Path) -> None:
+    """A robot that has stopped sending and drains (``wait_acked`` before it closes, as
+    ``MissionLink.close`` does) still gets a backlog larger than ``resend_burst`` acked: the drain
+    spends the refilled resend budget itself. (Before, the deposits past the first burst waited
+    for an ack or a message that never came, and stayed un-acked.)"""
+    clock = FakeClock()
+    cfg = config(tmp_path, rate_burst=8)
+    gate = asyncio.Event()
+
+    async def body() -> None:
+        async def held_sleep(seconds: float) -> None:
+            await gate.wait()
+
+        async with MissionControl(cfg, clock=clock) as mc:
+            robot = RobotClient(
+                mc.url, "r1", "t1", sleep=held_sleep, clock=clock, resend_rate_hz=5.0,
+                resend_burst=5,
+            )  # fmt: skip
+            await robot.connect()
+            ws = robot.connection
+            assert ws is not None and ws.transport is not None
+            ws.transport.abort()
+            await _until(lambda: not robot.connected)
+            seqs = [await robot.deposit(1.0, 1.0, 0.1) for _ in range(20)]
+            gate.set()
+            await robot.wait_connected()
+            await _until(lambda: len(robot.unacked) == 15)  # the first burst, acked
+
+            async def time_passes() -> None:  # the clock moves on; the robot sends nothing
+                for _ in range(20):
+                    await asyncio.sleep(0.05)
+                    clock.advance(1.0)
+
+            ticker = asyncio.create_task(time_passes())
+            await robot.wait_acked(timeout=10.0)
+            await ticker
+            assert not robot.unacked and mc.stats.get("error.rate_limited", 0) == 0
+            assert sorted(r.seq for r in mc.store.deposits_after(0)) == seqs
+            await robot.close()
+
+    run(body())
+
+
 async def _until(cond: Any, timeout: float = 5.0) -> None:
     async def loop() -> None:
         while not cond():

@@ -210,6 +210,7 @@ class RobotClient:
         self.ack_timeout_s = float(ack_timeout_s)
         self._clock = clock
         self._resend_budget = RateLimiter(resend_rate_hz, resend_burst, clock)
+        self._resend_step_s = 1.0 / float(resend_rate_hz)  # how often a drain retries
         self._sent_at: dict[int, float] = {}  # seq -> when last sent on the current connection
         self._resends: dict[int, int] = {}  # seq -> resends after a timeout (the wait doubles)
         self.open_timeout_s = open_timeout_s
@@ -530,8 +531,24 @@ class RobotClient:
             await asyncio.wait_for(self._patch_event.wait(), max(0.0, deadline - loop.time()))
 
     async def wait_acked(self, timeout: float = 5.0) -> None:
-        """Waits until every deposit so far is acknowledged."""
-        await asyncio.wait_for(self._all_acked.wait(), timeout)
+        """Waits until every deposit so far is acknowledged, resending the overdue ones meanwhile:
+        a robot that has stopped sending (draining before it closes) gives the paced resends no
+        other occasion, so a backlog larger than ``resend_burst`` would otherwise stay unsent.
+
+        Raises:
+            TimeoutError: if some deposit is still un-acked after ``timeout`` seconds.
+        """
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while not self._all_acked.is_set():
+            left = deadline - loop.time()
+            if left <= 0:
+                raise TimeoutError(f"{len(self._unacked)} deposits un-acked after {timeout} s")
+            with contextlib.suppress(asyncio.TimeoutError, TimeoutError):  # one before 3.11
+                await asyncio.wait_for(self._all_acked.wait(), min(left, self._resend_step_s))
+            ws = self._ws
+            if ws is not None and self._unacked:
+                await self._resend(ws)
 
     async def wait_connected(self, timeout: float = 5.0) -> None:
         """Waits until the link is up (after a reconnect, say)."""
