@@ -84,7 +84,7 @@ def _check_tokens(name: str, tokens: Any) -> dict[str, str]:
     return out
 
 
-def _read_yaml_or_json(p: Path, what: str, *, quote_error: bool) -> Any:
+def read_yaml_or_json(p: Path, what: str, *, quote_error: bool) -> Any:
     """A ``.json`` file as JSON, anything else as YAML (an empty YAML file reads as ``None``).
 
     Errors are ``ValueError`` naming ``what`` and the path; ``quote_error`` adds the parser's message.
@@ -113,7 +113,7 @@ def load_tokens(path: str | os.PathLike[str]) -> dict[str, str]:
     """
     p = Path(path)
     # The parser's message may quote the file's text, i.e. a token: only its type is shown.
-    data = _read_yaml_or_json(p, "tokens file", quote_error=False)
+    data = read_yaml_or_json(p, "tokens file", quote_error=False)
     if data is None:
         data = {}
     if not isinstance(data, Mapping):
@@ -316,7 +316,7 @@ class MissionConfig:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> MissionConfig:
         """Reads a YAML or JSON config file (see :meth:`from_mapping`)."""
-        data = _read_yaml_or_json(Path(path), "mission config", quote_error=True)
+        data = read_yaml_or_json(Path(path), "mission config", quote_error=True)
         return cls.from_mapping(data or {})
 
     def limits(self) -> Limits:

@@ -9,7 +9,6 @@ robots' metres, :meth:`Layout.from_env` a ``foraging-v0`` reset's layout scaled 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import threading
@@ -143,20 +142,10 @@ class Layout:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Layout:
         """Reads a layout file: JSON (``.json``) or YAML, with :meth:`to_dict`'s keys."""
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as e:
-            raise ValueError(f"layout file {p}: cannot read it ({e})") from None
-        try:
-            if p.suffix.lower() == ".json":
-                data = json.loads(text)
-            else:
-                import yaml
+        from stigmax.mission.config import read_yaml_or_json
 
-                data = yaml.safe_load(text)
-        except Exception as e:
-            raise ValueError(f"layout file {p}: not valid JSON/YAML ({e})") from None
+        p = Path(path)
+        data = read_yaml_or_json(p, "layout file", quote_error=True)
         return cls.from_mapping(data, f"layout file {p}")
 
 
