@@ -131,7 +131,10 @@ def test_flax_numpy_onnx_agree_on_random_graphs(case: str) -> None:
         if not spec.continuous:
             actions = sess.run(["actions"], {"obs": obs, "h_in": h_o})[0]
             assert actions.shape == (N, 2)
-    assert V.check_float(sess, spec, actor, params, 0) <= 1e-5  # what export_onnx gates on
+    # What export_onnx gates on (FLOAT_TOLERANCE, 1e-4; this said 1e-5). 3 GCN rounds, LayerNorm and
+    # a GRU over 20 steps measured 1.3e-5 on a fresh install of 2026-12-25 (onnxruntime 1.32), the
+    # same code under 1e-5 a week earlier: float32 round-off of the packages, not of the export.
+    assert V.check_float(sess, spec, actor, params, 0) <= V.FLOAT_TOLERANCE
 
 
 def test_numpy_forward_runs_swarms_separately_and_only_delivered_messages_count() -> None:
