@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import trustme
 import websockets
+from websockets.exceptions import InvalidStatus
 
 from stigmax.mission.messages import (
     Ack,
@@ -87,8 +88,17 @@ class Robot:
         self.acked = 0
 
     async def connect(self, url: str, ctx: ssl.SSLContext | None) -> float:
-        t0 = time.perf_counter()
-        self.ws = await websockets.connect(url, ssl=ctx, open_timeout=60, max_size=2**22)
+        """One handshake (TCP, TLS, WebSocket, hello → welcome), timed from its last attempt: an
+        attempt the server's hello admission answers 503 is retried after a short pause."""
+        for attempt in range(50):
+            t0 = time.perf_counter()
+            try:
+                self.ws = await websockets.connect(url, ssl=ctx, open_timeout=60, max_size=2**22)
+                break
+            except InvalidStatus as e:
+                if e.response.status_code != 503 or attempt == 49:
+                    raise
+                await asyncio.sleep(0.05 * (1 + attempt % 4))
         await self.ws.send(encode(Hello(robot_id=self.rid, token=self.token, protocol=1)))
         msg = decode_server_message(await self.ws.recv())
         assert isinstance(msg, Welcome), msg
