@@ -77,11 +77,8 @@ class RobotEndpoint:
         self._stats = stats
         self._spawn = spawn
         self._clock = clock
-        self._tick_positions: tuple[np.ndarray, np.ndarray] = (
-            np.zeros(0, dtype=object),
-            np.zeros((0, 2)),
-        )
-        self._tick_rows: dict[str, int] = {}  # robot id -> its row in _tick_positions
+        self._tick_xy = np.zeros((0, 2))  # the located robots' positions at the last tick
+        self._tick_rows: dict[str, int] = {}  # robot id -> its row in _tick_xy
         self._hello_bucket = RateLimiter(config.hello_rate_hz, config.hello_burst, clock)
         self.pending_hellos = 0
         """Robot connections between their upgrade and the end of their hello, right now."""
@@ -329,9 +326,9 @@ class RobotEndpoint:
         """An on-demand patch: neighbours from the other robots' positions at the last tick
         (what the tick's patches used), so a burst of requests costs one vectorised distance
         each, not a pass over every session."""
-        ids, xy = self._tick_positions
+        xy = self._tick_xy
         neighbours: tuple[int, float | None] = (0, None)
-        if len(ids):
+        if len(xy):
             d = np.hypot(xy[:, 0] - me.x, xy[:, 1] - me.y)
             row = self._tick_rows.get(session.robot_id)
             if row is not None:  # itself (a dict lookup, not a compare of every id)
@@ -343,7 +340,7 @@ class RobotEndpoint:
         """After a tick: every located robot's patch, with its neighbours at this tick."""
         located = self._registry.located()
         xy = np.array([(p.x, p.y) for _, p in located], np.float64).reshape(-1, 2)
-        self._tick_positions = (np.array([s.robot_id for s, _ in located], dtype=object), xy)
+        self._tick_xy = xy
         self._tick_rows = {s.robot_id: i for i, (s, _) in enumerate(located)}
         if not located:
             return
