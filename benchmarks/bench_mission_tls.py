@@ -38,6 +38,7 @@ import trustme
 import websockets
 from websockets.exceptions import InvalidStatus
 
+from stigmax.mission.client import Backoff
 from stigmax.mission.messages import (
     Ack,
     Deposit,
@@ -90,6 +91,7 @@ class Robot:
     async def connect(self, url: str, ctx: ssl.SSLContext | None) -> float:
         """One handshake (TCP, TLS, WebSocket, hello → welcome), timed from its last attempt: an
         attempt the server's hello admission answers 503 is retried after a short pause."""
+        backoff = Backoff(0.05, 2.0, 1.0)  # the robot client's schedule, as bench_mission's
         for attempt in range(50):
             t0 = time.perf_counter()
             try:
@@ -98,7 +100,7 @@ class Robot:
             except InvalidStatus as e:
                 if e.response.status_code != 503 or attempt == 49:
                     raise
-                await asyncio.sleep(0.05 * (1 + attempt % 4))
+                await asyncio.sleep(backoff.next_delay())
         await self.ws.send(encode(Hello(robot_id=self.rid, token=self.token, protocol=1)))
         msg = decode_server_message(await self.ws.recv())
         assert isinstance(msg, Welcome), msg
